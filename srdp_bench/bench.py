@@ -1,0 +1,334 @@
+"""Simulation-cost benchmark: ``python -m srdp_bench.bench``.
+
+Measures, in one process:
+
+(a) the control-step time of a task env and of ManiSkill's ``TwoRobotStackCube-v1`` (baseline),
+    both made with ``obs_mode="state"``, ``sim_backend="physx_cpu"``, ``render_backend="none"`` and
+    stepped with seeded random actions from ``env.action_space``. Repeats alternate between the envs
+    (A, B, A, B, ...) so that drifts in machine load hit both alike. Each repeat resets the env,
+    runs ``warmup`` untimed steps, then times ``steps`` calls of ``env.step`` (a reset on episode end
+    is not timed). The figure per env is the median over repeats of the per-step mean; the ratio
+    ours / baseline (ratio of the medians) is checked against ``STEP_BUDGET_RATIO``; the median
+    of the per-repeat ratios (ours / baseline for each back-to-back pair of repeats) is
+    reported too: on a noisy machine it is the steadier figure.
+(b) unless ``--skip-expert``: the wall time of full scripted-expert episodes (reset, expert
+    construction and every step until ``terminated | truncated``), checked against
+    ``EXPERT_BUDGET_S`` per episode.
+
+It prints a table and, with ``--json PATH``, writes every raw timing plus hardware, platform and
+library versions. Budgets are reported, not enforced: the exit status is 0 whenever it ran.
+
+The measuring functions take env ids, so they can be called on any registered env, e.g.
+``measure_step_times(["TwoRobotStackCube-v1", "TwoRobotStackCube-v1"], steps=50, repeats=2)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import importlib
+import json as _json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version as _pkg_version
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+#: task name (``--task``) -> gymnasium env id. The one place that names the tasks.
+TASK_ENV_IDS: dict[str, str] = {
+    "coating": "CoatingPolishing-v1",
+}
+#: task name -> scripted expert, as "module:Class"; imported only when the expert is timed.
+TASK_EXPERTS: dict[str, str] = {
+    "coating": "srdp_bench.tasks.coating_expert:CoatingExpert",
+}
+BASELINE_ENV_ID = "TwoRobotStackCube-v1"
+STEP_BUDGET_RATIO = 1.5  # ours / baseline, median control-step time
+EXPERT_BUDGET_S = 10.0  # wall time of one scripted-expert episode
+ENV_KWARGS: dict[str, Any] = dict(obs_mode="state", sim_backend="physx_cpu", render_backend="none")
+
+
+@dataclass
+class BenchConfig:
+    """Time control steps of a task env against ManiSkill's TwoRobotStackCube-v1, and a
+    scripted-expert episode."""
+
+    task: Annotated[
+        str, tyro.conf.arg(help="task name, one of: " + ", ".join(sorted(TASK_ENV_IDS)))
+    ] = "coating"
+    steps: int = 200
+    """timed control steps per repeat"""
+    repeats: int = 5
+    """repeats per env, interleaved between the envs"""
+    warmup: int = 20
+    """untimed steps after the reset that opens each repeat"""
+    episodes: int = 1
+    """scripted-expert episodes to time (seeds seed, seed+1, ...)"""
+    skip_expert: bool = False
+    """do not time the scripted expert"""
+    seed: int = 0
+    """base seed for resets and random actions (repeat i uses seed+i)"""
+    json: Path | None = None
+    """write all raw timings and system info to this JSON file"""
+
+
+def task_env_id(task: str) -> str:
+    """Env id for a task name; ``ValueError`` listing the valid names if unknown."""
+    try:
+        return TASK_ENV_IDS[task]
+    except KeyError:
+        valid = ", ".join(sorted(TASK_ENV_IDS))
+        raise ValueError(f"unknown task {task!r}; valid tasks: {valid}") from None
+
+
+def make_env(env_id: str):
+    """``gym.make(env_id)`` with the benchmark's settings (state obs, PhysX CPU, no renderer)."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers ManiSkill's envs)
+
+    return gym.make(env_id, **ENV_KWARGS)
+
+
+def _done(terminated: Any, truncated: Any) -> bool:
+    """True when the (possibly batched, tensor-valued) episode flags say the episode ended."""
+    flag = terminated | truncated
+    return bool(flag.any()) if hasattr(flag, "any") else bool(flag)
+
+
+def time_steps(env, *, steps: int, warmup: int, seed: int) -> dict[str, Any]:
+    """One repeat: reset(seed), ``warmup`` untimed steps, then ``steps`` timed ``env.step`` calls.
+
+    Actions are drawn beforehand from ``env.action_space`` seeded with ``seed``, so sampling is not
+    timed. An episode that ends is reset (untimed) and stepping goes on.
+    """
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(warmup + steps)]
+    env.reset(seed=seed)
+    step_s: list[float] = []
+    resets = 0
+    gc.collect()
+    for i, action in enumerate(actions):
+        t0 = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(action)
+        dt = time.perf_counter() - t0
+        if i >= warmup:
+            step_s.append(dt)
+        if _done(terminated, truncated):
+            env.reset()
+            resets += 1
+    return {"seed": seed, "mean_s": statistics.fmean(step_s), "resets": resets, "step_s": step_s}
+
+
+def measure_step_times(
+    env_ids: Sequence[str],
+    *,
+    steps: int = 200,
+    repeats: int = 5,
+    warmup: int = 20,
+    seed: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Control-step timing of each env id, repeats interleaved (A, B, A, B, ...).
+
+    Returns one dict per entry of ``env_ids`` (the same id may appear twice), in order, with
+    ``median_s`` (median over repeats of the per-step mean), ``make_s`` and the raw ``repeats``.
+    """
+    if steps < 1 or repeats < 1 or warmup < 0:
+        raise ValueError("need steps >= 1, repeats >= 1, warmup >= 0")
+    envs, results = [], []
+    try:
+        for env_id in env_ids:
+            t0 = time.perf_counter()
+            envs.append(make_env(env_id))
+            results.append({"env_id": env_id, "make_s": time.perf_counter() - t0, "repeats": []})
+        for r in range(repeats):
+            for env, res in zip(envs, results):
+                rep = time_steps(env, steps=steps, warmup=warmup, seed=seed + r)
+                res["repeats"].append(rep)
+                if log:
+                    log(f"  repeat {r + 1}/{repeats} {res['env_id']}: {rep['mean_s'] * 1e3:.3f} ms/step")
+    finally:
+        for env in envs:
+            env.close()
+    for res in results:
+        means = [rep["mean_s"] for rep in res["repeats"]]
+        res.update(median_s=statistics.median(means), min_s=min(means), max_s=max(means))
+    return results
+
+
+def load_expert(spec: str) -> type:
+    """Import a "module:Class" expert spec."""
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def run_expert_episodes(
+    env_id: str, expert_cls: type, *, episodes: int = 1, seed: int = 0
+) -> dict[str, Any]:
+    """Wall time of full scripted-expert episodes on one env (made once, untimed in the episodes).
+
+    Each episode times ``reset(seed)``, ``expert_cls(env.unwrapped, seed=seed)`` and the loop
+    ``expert.act(obs, info)`` / ``env.step`` until ``terminated | truncated``.
+    """
+    t0 = time.perf_counter()
+    env = make_env(env_id)
+    out: dict[str, Any] = {"env_id": env_id, "make_s": time.perf_counter() - t0, "episodes": []}
+    try:
+        for e in range(episodes):
+            s = seed + e
+            gc.collect()
+            t0 = time.perf_counter()
+            obs, info = env.reset(seed=s)
+            expert = expert_cls(env.unwrapped, seed=s)
+            n = 0
+            while True:
+                action = expert.act(obs, info)
+                obs, _, terminated, truncated, info = env.step(action)
+                n += 1
+                if _done(terminated, truncated):
+                    break
+            wall = time.perf_counter() - t0
+            success = info.get("success") if isinstance(info, dict) else None
+            if success is not None:
+                success = bool(success.all()) if hasattr(success, "all") else bool(success)
+            out["episodes"].append(
+                {
+                    "seed": s,
+                    "wall_s": wall,
+                    "steps": n,
+                    "terminated": bool(terminated.any()) if hasattr(terminated, "any") else bool(terminated),
+                    "truncated": bool(truncated.any()) if hasattr(truncated, "any") else bool(truncated),
+                    "success": success,
+                }
+            )
+    finally:
+        env.close()
+    walls = [ep["wall_s"] for ep in out["episodes"]]
+    out.update(median_s=statistics.median(walls), max_s=max(walls))
+    return out
+
+
+def system_info() -> dict[str, Any]:
+    """Hardware, platform and library versions, for the JSON record."""
+
+    def ver(pkg: str) -> str | None:
+        try:
+            return _pkg_version(pkg)
+        except PackageNotFoundError:
+            return None
+
+    def proc_field(path: str, key: str) -> str | None:
+        try:
+            for line in Path(path).read_text().splitlines():
+                if line.startswith(key):
+                    return line.split(":", 1)[1].strip()
+        except OSError:
+            pass
+        return None
+
+    info: dict[str, Any] = {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_model": proc_field("/proc/cpuinfo", "model name") or platform.processor() or None,
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "mem_total": proc_field("/proc/meminfo", "MemTotal"),
+        "python": sys.version.split()[0],
+        "versions": {p: ver(p) for p in ("srdp-bench", "torch", "mani-skill", "sapien", "gymnasium", "numpy")},
+    }
+    try:
+        import torch
+
+        info["torch_num_threads"] = torch.get_num_threads()
+    except ImportError:
+        pass
+    return info
+
+
+def _verdict(ok: bool) -> str:
+    return "OK" if ok else "OVER BUDGET"
+
+
+def run(cfg: BenchConfig) -> dict[str, Any]:
+    """Run the benchmark described by ``cfg``; print the results and return the JSON record."""
+    env_id = task_env_id(cfg.task)
+    import srdp_bench.tasks  # noqa: F401  (registers the srdp-bench envs)
+
+    record: dict[str, Any] = {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()},
+        "env_id": env_id,
+        "baseline_env_id": BASELINE_ENV_ID,
+        "env_kwargs": ENV_KWARGS,
+        "system": system_info(),
+    }
+    print(f"control-step timing: {env_id} vs {BASELINE_ENV_ID}, {cfg.repeats} interleaved repeats "
+          f"x {cfg.steps} steps after {cfg.warmup} warm-up")
+    ours, base = measure_step_times(
+        [env_id, BASELINE_ENV_ID], steps=cfg.steps, repeats=cfg.repeats, warmup=cfg.warmup,
+        seed=cfg.seed, log=print,
+    )
+    ratio = ours["median_s"] / base["median_s"]
+    # Back-to-back repeats share the machine's state, so their ratio is steadier than the ratio
+    # of medians on a noisy (virtual) machine; recorded alongside, the verdict uses ``ratio``.
+    paired = [a["mean_s"] / b["mean_s"] for a, b in zip(ours["repeats"], base["repeats"])]
+    record["step"] = {
+        "ours": ours, "baseline": base, "ratio": ratio, "paired_ratios": paired,
+        "paired_ratio_median": statistics.median(paired), "budget_ratio": STEP_BUDGET_RATIO,
+        "within_budget": ratio <= STEP_BUDGET_RATIO,
+    }
+    if not cfg.skip_expert:
+        expert_spec = TASK_EXPERTS.get(cfg.task)
+        if expert_spec is None:
+            print(f"no scripted expert for task {cfg.task!r}: skipping the expert episode")
+        else:
+            print(f"scripted-expert episodes: {cfg.episodes} on {env_id}")
+            ex = run_expert_episodes(env_id, load_expert(expert_spec), episodes=cfg.episodes, seed=cfg.seed)
+            ex.update(expert=expert_spec, budget_s=EXPERT_BUDGET_S, within_budget=ex["max_s"] <= EXPERT_BUDGET_S)
+            record["expert"] = ex
+
+    # ---- table ----
+    print()
+    print(f"{'env':<26}{'median ms/step':>15}{'min':>9}{'max':>9}{'make s':>9}")
+    for res in (ours, base):
+        print(f"{res['env_id']:<26}{res['median_s'] * 1e3:>15.3f}{res['min_s'] * 1e3:>9.3f}"
+              f"{res['max_s'] * 1e3:>9.3f}{res['make_s']:>9.2f}")
+    print(f"ratio ours/baseline: {ratio:.2f}x (budget {STEP_BUDGET_RATIO:.2f}x) "
+          f"{_verdict(record['step']['within_budget'])}")
+    print(f"median of per-repeat ratios: {record['step']['paired_ratio_median']:.2f}x")
+    if "expert" in record:
+        ex = record["expert"]
+        print()
+        print(f"{'expert episode':<26}{'wall s':>9}{'steps':>8}{'success':>9}")
+        for ep in ex["episodes"]:
+            print(f"{'seed ' + str(ep['seed']):<26}{ep['wall_s']:>9.2f}{ep['steps']:>8}{str(ep['success']):>9}")
+        print(f"slowest episode: {ex['max_s']:.2f} s (budget {EXPERT_BUDGET_S:.0f} s) "
+              f"{_verdict(ex['within_budget'])}")
+    if cfg.json is not None:
+        cfg.json.parent.mkdir(parents=True, exist_ok=True)
+        cfg.json.write_text(_json.dumps(record, indent=1) + "\n")
+        print(f"\nwrote {cfg.json}")
+    return record
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = tyro.cli(BenchConfig, args=argv, prog="python -m srdp_bench.bench")
+    try:
+        task_env_id(cfg.task)
+        if cfg.steps < 1 or cfg.repeats < 1 or cfg.warmup < 0 or cfg.episodes < 1:
+            raise ValueError("need --steps >= 1, --repeats >= 1, --warmup >= 0, --episodes >= 1")
+    except ValueError as e:
+        print(f"srdp_bench.bench: {e}", file=sys.stderr)
+        return 2
+    run(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

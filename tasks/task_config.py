@@ -1,0 +1,100 @@
+"""Typed view of a task's data file (``tasks/data/<task>.toml``): layout, process law, stage table."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+STAGE_KINDS = ("stabilise", "polish", "grasp", "clean", "transport", "chamfer")
+FAILURE_CATEGORIES = ("STF", "CSF", "PPF", "OTH")
+
+_REQUIRED = {
+    "stabilise": ("support_force", "hold_time", "max_vibration"),
+    "polish": ("region", "spindle_rpm", "stage_factor", "target_ra", "log_tolerance", "force_band", "feed_band",
+               "force_rate", "feed_rate", "band", "coverage_required", "min_dwell", "depth_limit",
+               "edge_cut_distance", "force_cv_limit", "contact_loss_limit", "n_points", "leave_time"),
+    "grasp": ("hold_time",),
+    "clean": ("regions", "residual_dust"),
+}
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One row of the stage table. ``params`` holds the kind-specific thresholds (units in the TOML)."""
+
+    index: int
+    name: str
+    kind: str
+    time_limit: float
+    transition_limit: float
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.kind not in STAGE_KINDS:
+            raise ValueError(f"stage {self.name!r}: unknown kind {self.kind!r}; valid: {', '.join(STAGE_KINDS)}")
+        missing = [k for k in _REQUIRED.get(self.kind, ()) if k not in self.params]
+        if missing:
+            raise ValueError(f"stage {self.name!r} ({self.kind}) is missing {', '.join(missing)}")
+        if self.time_limit <= 0 or self.transition_limit <= 0:
+            raise ValueError(f"stage {self.name!r}: time limits must be positive")
+
+    def __getitem__(self, key: str) -> Any:
+        return self.params[key]
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """A parsed task file. Sections other than the stage table stay plain dicts (see the TOML)."""
+
+    path: Path
+    version: str
+    control_freq: int
+    sim_freq: int
+    max_episode_steps: int
+    sections: dict[str, dict[str, Any]]
+    stages: tuple[StageSpec, ...]
+    failure_rules: tuple[tuple[str, str], ...]
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return 1.0 / self.control_freq
+
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.stages)
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        return self.sections[section]
+
+
+def load_task_config(name_or_path: str | Path) -> TaskConfig:
+    """Load ``tasks/data/<name>.toml`` (or a path); raises with the file name on any problem."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = DATA_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        known = sorted(p.stem for p in DATA_DIR.glob("*.toml"))
+        raise FileNotFoundError(f"task file {path} not found; known tasks: {', '.join(known)}")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+    try:
+        stages = []
+        for i, row in enumerate(raw.pop("stage")):
+            row = dict(row)
+            stages.append(StageSpec(index=i, name=row.pop("name"), kind=row.pop("kind"),
+                                    time_limit=float(row.pop("time_limit")),
+                                    transition_limit=float(row.pop("transition_limit")), params=row))
+        rules = tuple((r["signal"], r["category"]) for r in raw.pop("failure_rule"))
+        bad = [c for _, c in rules if c not in FAILURE_CATEGORIES]
+        if bad:
+            raise ValueError(f"unknown failure categories {bad}; valid: {', '.join(FAILURE_CATEGORIES)}")
+        scalars = {k: raw.pop(k) for k in ("version", "control_freq", "sim_freq", "max_episode_steps")}
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: malformed task file ({exc!r})") from exc
+    return TaskConfig(path=path, stages=tuple(stages), failure_rules=rules, sections=raw, **scalars)
