@@ -82,6 +82,7 @@ def build_cabin(scene, panel: dict, mount: dict, name: str = "cabin"):
     visuals = render_device_available()
     builder = scene.create_articulation_builder()
     builder.set_name(name)
+    builder.initial_pose = sapien.Pose([0, 0, 0.2])
     root = builder.create_link_builder()
     root.set_name(f"{name}_mount")
     root.add_box_collision(sapien.Pose([0, 0, -0.15]), half_size=[0.04, 0.04, 0.02], density=500)
@@ -116,15 +117,15 @@ def build_cabin(scene, panel: dict, mount: dict, name: str = "cabin"):
     return builder.build(name=name, fix_root_link=True)
 
 
-def build_holder(scene, height: float, name: str = "vacuum_holder"):
-    """Static plinth (0.08 x 0.08 m) whose top is at ``height`` above its base."""
+def build_holder(scene, height: float, position, name: str = "vacuum_holder"):
+    """Static plinth (0.12 x 0.12 m) at ``position`` (world, m) whose top is ``height`` above its base."""
     b = scene.create_actor_builder()
-    half = [0.04, 0.04, height / 2]
+    half = [0.06, 0.06, height / 2]
     b.add_box_collision(sapien.Pose([0, 0, height / 2]), half_size=half)
     if render_device_available():
         b.add_box_visual(sapien.Pose([0, 0, height / 2]), half_size=half,
                          material=sapien.render.RenderMaterial(base_color=HOLDER_COLOR))
-    b.initial_pose = sapien.Pose([0, 0, 0])
+    b.initial_pose = sapien.Pose(list(position))
     return b.build_static(name=name)
 
 

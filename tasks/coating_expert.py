@@ -93,9 +93,11 @@ class CoatingExpert:
         self.plans = [_EnvPlan(OperatorStyle.draw(rng, band)) for _ in range(self.env.num_envs)]
 
     # ------------------------------------------------------------------ helpers
-    def _tool_rotation(self, normal_w: torch.Tensor) -> torch.Tensor:
+    def _tool_rotation(self, normal_w: torch.Tensor, i: int = 0) -> torch.Tensor:
+        """Tool frame with z into the surface; the free spin about z keeps the current tool x axis."""
         z = -normal_w / torch.linalg.norm(normal_w)
-        x = torch.tensor([1.0, 0.0, 0.0]) - z * z[0]
+        x0 = self.env.controller.ref_rot[i, 1, :, 0].cpu()
+        x = x0 - z * (x0 @ z)
         x = x / torch.linalg.norm(x)
         y = torch.linalg.cross(z, x)
         return torch.stack([x, y, z], dim=1)
@@ -211,14 +213,14 @@ class CoatingExpert:
             plan.path_phase = s.start_phases[k]
             p, n = self._region_point(i, region, plan.path_phase, offset, 0.04)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
             if torch.linalg.norm(tcp - p) < 0.004:
                 plan.phase = prefix + "descend"
                 plan.travelled = 0.0
         elif step == "descend":
             p, n = self._region_point(i, region, plan.path_phase, offset, 0.0)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
             a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
             a[I_FORCE], a[I_FEED] = s.force, self._feed(plan, st)
             if float(env.force_meas[i]) > 0.6 * s.force:
@@ -230,7 +232,7 @@ class CoatingExpert:
             look = plan.path_phase + s.directions[k] * 0.006 / perim
             p, n = self._region_point(i, region, look, offset, 0.0)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
             a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
             a[I_FORCE], a[I_FEED] = s.force, v
             if plan.travelled >= s.loops * perim:
@@ -238,7 +240,7 @@ class CoatingExpert:
         elif step == "lift":
             p, n = self._region_point(i, region, plan.path_phase, offset, 0.05)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
             if torch.linalg.norm(tcp - p) < 0.01:
                 if k == 0:
                     plan.phase = "ci_approach"

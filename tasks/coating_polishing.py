@@ -42,7 +42,7 @@ import torch
 from gymnasium.utils import seeding
 from gymnasium.vector.utils import batch_space
 from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.utils.geometry.rotation_conversions import matrix_to_euler_angles, quaternion_to_matrix, matrix_to_quaternion
+from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion, quaternion_to_matrix
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
@@ -51,6 +51,7 @@ from . import cabin_scene
 from .process_controller import (ACTION_DIM, I_FORCE, I_SPINDLE, I_VACUUM, ProcessController, action_bounds,
                                  sanitize)
 from .process_sim import HoleBandGeometry, ProcessRates, RoughnessLaw, SurfaceRegion, smooth_field
+from .arm_ik import ArmIK
 from .robots import HEAD_STIFFNESS
 from .stage_tracker import StageTracker
 from .task_config import load_task_config
@@ -88,6 +89,9 @@ class CoatingPolishingEnv(BaseEnv):
                                 p["ra_unit"])
         self.rates = ProcessRates(p["preston"], p["relax_depth"], p["dust_per_um"], self.cfg["vacuum"]["pickup_rate"])
         self._np_random_seeded = False
+        kwargs.setdefault("control_mode", "pd_joint_pos")
+        if kwargs["control_mode"] != "pd_joint_pos":
+            raise ValueError("CoatingPolishing-v1 runs its own process controller; control_mode must be 'pd_joint_pos'")
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
         lo, hi = action_bounds(self.cfg["action"])
         self._act_lo, self._act_hi = lo.to(self.device), hi.to(self.device)
@@ -116,6 +120,7 @@ class CoatingPolishingEnv(BaseEnv):
     def _load_agent(self, options: dict):
         lay = self.cfg["layout"]
         super()._load_agent(options, [sapien.Pose(p=lay["left_base"]), sapien.Pose(p=lay["right_base"])])
+        self.arm_ik = [ArmIK(agent, agent.ee_link_name, agent.arm_joint_names) for agent in self.agent.agents]
 
     def _load_scene(self, options: dict):
         ground = self.scene.create_actor_builder()
@@ -125,8 +130,8 @@ class CoatingPolishingEnv(BaseEnv):
         self.cabin = cabin_scene.build_cabin(self.scene, self.cfg["panel"], self.cfg["mount"])
         self.cabin_link = self.cabin.links_map["cabin_body"]
         self.mount_joint = self.cabin.active_joints_map["cabin_mount_joint"]
-        self.holder = cabin_scene.build_holder(self.scene, self.cfg["layout"]["holder_height"])
-        self.holder_kinematic = False
+        self.holder = cabin_scene.build_holder(self.scene, self.cfg["layout"]["holder_height"],
+                                               self.cfg["layout"]["holder_pos"])
         self.vacuum = cabin_scene.build_vacuum(self.scene, self.cfg["vacuum"])
         panel = self.cfg["panel"]
         self.regions: dict[str, SurfaceRegion] = {}
@@ -163,6 +168,7 @@ class CoatingPolishingEnv(BaseEnv):
         self.last_action = z(ACTION_DIM)
         self._head_force_sum = z(3)
         self._substeps = 0
+        self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed=None, options=None):
@@ -302,8 +308,8 @@ class CoatingPolishingEnv(BaseEnv):
         out = {}
         for i, (key, agent) in enumerate(self.agent.agents_dict.items()):
             base = agent.robot.pose.p
-            euler = matrix_to_euler_angles(rot[:, i], "XYZ")
-            cmd = torch.cat([pos[:, i] - base, euler], dim=1)
+            target = Pose.create_from_pq(pos[:, i] - base, matrix_to_quaternion(rot[:, i]))
+            cmd = self.arm_ik[i].solve(target)
             if i == 0:
                 cmd = torch.cat([cmd, grip.unsqueeze(1)], dim=1)
             out[key] = cmd
@@ -350,9 +356,13 @@ class CoatingPolishingEnv(BaseEnv):
         near_pad = torch.linalg.norm(self.to_cabin(self.left.tcp.pose.p) - pad_top, dim=-1) < 0.05
         holding = near_pad & (self.support_force > 1.0)
         # cabin vibration
+        # cabin vibration amplitude (m) from the RMS of step-to-step mount displacement: a sinusoid
+        # A sin(w t) sampled every dt has step differences of RMS sqrt(2) A sin(w dt / 2); slow
+        # quasi-static sag under the pressing forces barely contributes.
         z = self.cabin.get_qpos()[:, 0]
         self.vib_hist = torch.cat([self.vib_hist[:, 1:], z.unsqueeze(1)], dim=1)
-        self.vibration = 0.5 * (self.vib_hist.max(1).values - self.vib_hist.min(1).values)
+        rms = self.vib_hist.diff(dim=1).pow(2).mean(1).sqrt()
+        self.vibration = rms / (math.sqrt(2) * self._vib_gain)
         # --- process on each polished region
         activity = torch.zeros(N, len(self.cfg.stages), dtype=torch.bool, device=d)
         activity[:, 0] = holding

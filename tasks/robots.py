@@ -38,6 +38,7 @@ from mani_skill import PACKAGE_ASSET_DIR
 from mani_skill.agents.base_agent import BaseAgent, Keyframe
 from mani_skill.agents.controllers import (
     PDEEPoseControllerConfig,
+    PDJointPosControllerConfig,
     PDJointPosMimicControllerConfig,
     deepcopy_dict,
 )
@@ -321,6 +322,19 @@ def _arm_ee_pose_config(agent: BaseAgent) -> PDEEPoseControllerConfig:
     )
 
 
+def _arm_joint_pos_config(agent: BaseAgent) -> PDJointPosControllerConfig:
+    """Absolute joint targets (rad) for the 7 arm joints; the tasks solve IK themselves (tasks/arm_ik.py)."""
+    return PDJointPosControllerConfig(
+        ARM_JOINTS,
+        lower=None,
+        upper=None,
+        stiffness=agent.arm_stiffness,
+        damping=agent.arm_damping,
+        force_limit=agent.arm_force_limit,
+        normalize_action=False,
+    )
+
+
 @register_agent()
 class SrdpPandaGripper(Panda):
     """Panda with a stiffer arm; only ``pd_ee_pose`` (7-D: abs. EE pose of
@@ -347,7 +361,8 @@ class SrdpPandaGripper(Panda):
             mimic={"panda_finger_joint2": {"joint": "panda_finger_joint1"}},
         )
         return deepcopy_dict(
-            dict(pd_ee_pose=dict(arm=_arm_ee_pose_config(self), gripper=gripper))
+            dict(pd_ee_pose=dict(arm=_arm_ee_pose_config(self), gripper=gripper),
+                 pd_joint_pos=dict(arm=_arm_joint_pos_config(self), gripper=gripper))
         )
 
 
@@ -361,7 +376,12 @@ class SrdpPandaSpindle(BaseAgent):
     """
 
     uid = "srdp_panda_spindle"
-    urdf_config = dict()
+    # A spinning disc rubs in every direction, so the net tangential drag on the path is small and
+    # kinetic: low friction on the disc avoids stick-slip that a non-rotating contact would show.
+    urdf_config = dict(
+        _materials=dict(disc=dict(static_friction=0.05, dynamic_friction=0.05, restitution=0.0)),
+        link=dict(polish_head=dict(material="disc")),
+    )
     keyframes = dict(
         rest=Keyframe(qpos=np.array(REST_QPOS_ARM + [0.0]), pose=sapien.Pose())
     )
@@ -378,7 +398,8 @@ class SrdpPandaSpindle(BaseAgent):
 
     @property
     def _controller_configs(self):
-        return deepcopy_dict(dict(pd_ee_pose=dict(arm=_arm_ee_pose_config(self))))
+        return deepcopy_dict(dict(pd_ee_pose=dict(arm=_arm_ee_pose_config(self)),
+                                  pd_joint_pos=dict(arm=_arm_joint_pos_config(self))))
 
     def _after_init(self):
         links = self.robot.links_map

@@ -1,0 +1,78 @@
+"""Behaviour of CoatingPolishing-v1 that users rely on (physics on the CPU backend)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+import srdp_bench.tasks  # noqa: F401
+
+KW = dict(sim_backend="physx_cpu", render_backend="none")
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("CoatingPolishing-v1", obs_mode="state", **KW)
+    yield e
+    e.close()
+
+
+def test_check_env_passes():
+    e = gym.make("CoatingPolishing-v1", obs_mode="state", **KW)
+    check_env(CPUGymWrapper(e.unwrapped), skip_render_check=True, skip_close_check=True)
+    e.close()
+
+
+def test_state_dict_obs_has_no_stage_or_roughness():
+    e = gym.make("CoatingPolishing-v1", obs_mode="state_dict", **KW)
+    obs, info = e.reset(seed=0)
+    keys = set(obs["extra"].keys())
+    assert {"left_tcp_pose", "right_tcp_pose", "force", "tool_mode"} <= keys
+    assert not any("stage" in k or "ra" == k[:2] for k in keys)
+    assert "stage" in info and "ra_points_square" in info
+    e.close()
+
+
+def test_same_seed_same_initial_state_different_seed_differs(env):
+    env.reset(seed=5)
+    s1 = env.unwrapped.get_state_dict()
+    env.reset(seed=5)
+    s2 = env.unwrapped.get_state_dict()
+    env.reset(seed=6)
+    s3 = env.unwrapped.get_state_dict()
+    flat = lambda s: torch.cat([v.flatten() for v in _leaves(s)])
+    assert torch.equal(flat(s1), flat(s2))
+    assert not torch.equal(flat(s1), flat(s3))
+    u = env.unwrapped
+    assert not torch.equal(s1["task"]["law_params"], s3["task"]["law_params"])
+
+
+def _leaves(d):
+    for v in d.values():
+        yield from (_leaves(v) if isinstance(v, dict) else [v])
+
+
+def test_nan_inf_and_huge_actions_are_clipped_and_counted(env):
+    obs, info = env.reset(seed=1)
+    a = torch.zeros(1, 18)
+    a[0, :6] = float("nan")
+    a[0, 13] = float("inf")
+    a[0, 14] = 1e12
+    obs, r, term, trunc, info = env.step(a)
+    assert torch.isfinite(obs).all()
+    assert int(info["action_nonfinite"][0]) == 7 and int(info["action_clipped"][0]) == 1
+
+
+def test_doing_nothing_succeeds_on_no_polishing_stage(env):
+    obs, info = env.reset(seed=2)
+    u = env.unwrapped
+    hold = torch.zeros(1, 18)
+    hold[0, 0:3] = u.left.tcp.pose.p[0]
+    hold[0, 3:6] = u.right.tcp_pose.p[0]
+    for _ in range(int(u.cfg.stages[0].time_limit / u.cfg.dt) + 5):
+        obs, r, term, trunc, info = env.step(hold)
+    assert not bool(info["stage_success"][0, 0])
+    assert int(info["stage"][0]) >= 1
+    assert not bool(info["stage_success"][0, 1:3].any())
