@@ -181,7 +181,7 @@ def test_stripped_urdf_has_no_visuals(tmp_path, monkeypatch, which):
 def test_agent_setup(env):
     env.reset(seed=0)
     g, s = agents(env)
-    assert g.supported_control_modes == ["pd_ee_pose"] == s.supported_control_modes
+    assert g.supported_control_modes == ["pd_ee_pose", "pd_joint_pos"] == s.supported_control_modes
     assert g.action_space.shape == (7,) and s.action_space.shape == (6,)
     assert g.ee_link_name == "panda_hand_tcp" and s.ee_link_name == "spindle_tcp"
     # head joint: passive spring, not driven by the arm controller
