@@ -25,36 +25,47 @@ def _q_about_x(angle: float) -> list[float]:
     return [math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0]
 
 
-def _strip_edges(lo: float, hi: float, fine_lo: float, fine_hi: float, fine: float, coarse: float) -> list[float]:
-    """Strip boundaries along s: ``fine`` spacing inside [fine_lo, fine_hi], ``coarse`` outside."""
+def _strip_edges(lo: float, hi: float, fine_lo: float, fine_hi: float, fine: float, coarse: float,
+                 breaks: tuple[float, ...] = ()) -> list[float]:
+    """Strip boundaries along s: ``fine`` spacing inside [fine_lo, fine_hi], ``coarse`` outside,
+    with a boundary at every value in ``breaks`` (e.g. a square hole's edges)."""
+    stops = sorted({fine_lo, *breaks, hi})
     edges = [lo]
     while edges[-1] < hi - 1e-9:
         s = edges[-1]
         step = fine if fine_lo - 1e-9 <= s < fine_hi else coarse
         nxt = min(s + step, hi)
-        if s < fine_lo < nxt:
-            nxt = fine_lo
+        for stop in stops:
+            if s + 1e-9 < stop < nxt:
+                nxt = stop
+                break
         edges.append(nxt)
     return edges
 
 
 def panel_boxes(panel: dict) -> list[tuple[list[float], list[float], list[float]]]:
-    """Collision boxes (centre, quaternion wxyz, half sizes) in the cabin frame for the panel with holes."""
+    """Collision boxes (centre, quaternion wxyz, half sizes) in the cabin frame for the panel with holes.
+
+    Strips run along x. Strip boundaries fall on the square hole's edges, so its collision opening is
+    exact; across the circular hole each strip's opening is the chord at the strip's far side, so the
+    collision opening lies inside the true circle and a tool kept outside the circle never drops in.
+    """
     R, t = panel["radius"], panel["thickness"]
     (x0, x1), (y0, y1) = panel["x_range"], panel["y_range"]
     sq_c, sq_h = panel["square_center"], panel["square_side"] / 2
     ci_c, ci_r = panel["circle_center"], panel["circle_radius"]
     fine_lo = min(sq_c[1] - sq_h, ci_c[1] - ci_r) - 0.002
     fine_hi = max(sq_c[1] + sq_h, ci_c[1] + ci_r) + 0.002
-    edges = _strip_edges(y0, y1, fine_lo, fine_hi, panel["strip_width"], panel["coarse_strip_width"])
+    edges = _strip_edges(y0, y1, fine_lo, fine_hi, panel["strip_width"], panel["coarse_strip_width"],
+                         breaks=(sq_c[1] - sq_h, sq_c[1] + sq_h))
     boxes = []
     for a, b in zip(edges[:-1], edges[1:]):
         gaps = []
-        if a < sq_c[1] + sq_h and b > sq_c[1] - sq_h:
+        if a >= sq_c[1] - sq_h - 1e-9 and b <= sq_c[1] + sq_h + 1e-9:
             gaps.append((sq_c[0] - sq_h, sq_c[0] + sq_h))
-        if a < ci_c[1] + ci_r and b > ci_c[1] - ci_r:
-            dy = 0.0 if a <= ci_c[1] <= b else min(abs(a - ci_c[1]), abs(b - ci_c[1]))
-            w = math.sqrt(max(ci_r**2 - dy**2, 0.0))
+        far = max(abs(a - ci_c[1]), abs(b - ci_c[1]))
+        if far < ci_r:
+            w = math.sqrt(ci_r**2 - far**2)
             gaps.append((ci_c[0] - w, ci_c[0] + w))
         runs, start = [], x0
         for g0, g1 in sorted(gaps):

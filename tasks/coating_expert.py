@@ -25,6 +25,11 @@ from .process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I
 
 # Left hand pointing down with fingers closing along world x (matches the vacuum handle).
 LEFT_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
+PAD_HOVER = 0.03           # m above the pad where the fast approach ends
+SUPPORT_SEEK_SPEED = 0.03  # m/s descent toward the pad until it is touched
+SUPPORT_GAIN = 1.0e-3      # m / (N s), support force loop gain
+SUPPORT_MAX_RATE = 0.01    # m/s, cap on the loop's correction speed
+SUPPORT_FILTER = 0.3       # first-order filter coefficient per step on the measured support force
 
 
 @dataclass
@@ -67,6 +72,7 @@ class _EnvPlan:
     path_phase: float = 0.0
     travelled: float = 0.0
     left_z_offset: float = 0.0
+    support_filt: float = 0.0
     grasp_offset: torch.Tensor | None = None
     clean_idx: int = 0
     clean_phase: float = 0.0
@@ -107,14 +113,14 @@ class CoatingExpert:
         uv = region.geometry.offset_point(torch.tensor([phase]), offset)
         R = self.env.cfg["panel"]["radius"]
         p_c, n_c = cabin_scene.surface_point(uv, R, lift)
-        pose = self.env.cabin_link.pose
+        pose = self.env.cabin.pose  # mount root: the cabin's rest pose, not its vibrating body
         Rw = quaternion_to_matrix(pose.q[i:i + 1])[0]
         return (Rw @ p_c[0]) + pose.p[i], Rw @ n_c[0]
 
     def _pad_point(self, i: int, lift: float):
         panel = self.env.cfg["panel"]
         p_c = torch.tensor([*panel["pad_center"], panel["pad_top_z"] + lift])
-        pose = self.env.cabin_link.pose
+        pose = self.env.cabin.pose  # mount root: the cabin's rest pose, not its vibrating body
         Rw = quaternion_to_matrix(pose.q[i:i + 1])[0]
         return Rw @ p_c + pose.p[i]
 
@@ -163,15 +169,15 @@ class CoatingExpert:
         # ---- stabilisation: press the pad with the preferred force and keep it during polishing
         if plan.phase in ("stab_approach", "stab_press") or plan.phase.startswith(("sq_", "ci_")):
             if plan.phase == "stab_approach":
-                target = self._pad_point(i, 0.05)
+                target = self._pad_point(i, PAD_HOVER)
                 a[SL_P_LEFT] = target
                 a[I_GRIP] = 1.0
                 if torch.linalg.norm(left_tcp - target) < 0.01:
                     plan.phase = "stab_press"
-                    plan.left_z_offset = 0.0
+                    plan.left_z_offset = PAD_HOVER
+                    plan.support_filt = 0.0
             else:
-                plan.left_z_offset -= 4.0e-3 * (s.support_force - support) * dt
-                plan.left_z_offset = min(max(plan.left_z_offset, -0.03), 0.03)
+                self._support_loop(plan, support)
                 a[SL_P_LEFT] = self._pad_point(i, plan.left_z_offset)
                 a[I_GRIP] = 1.0
                 if plan.phase == "stab_press" and int(env.tracker.stage[i]) >= 1:
@@ -185,6 +191,16 @@ class CoatingExpert:
         elif plan.phase.startswith("clean_"):
             self._clean(i, a)
         return a
+
+    def _support_loop(self, plan: _EnvPlan, support: float) -> None:
+        """Move the pad press point: slow descent until touch, then a low-gain loop on the filtered force."""
+        plan.support_filt += SUPPORT_FILTER * (support - plan.support_filt)
+        if plan.support_filt < 0.5 and support < 1.0:
+            step = -SUPPORT_SEEK_SPEED * self.dt
+        else:
+            step = -SUPPORT_GAIN * (plan.style.support_force - plan.support_filt) * self.dt
+            step = min(max(step, -SUPPORT_MAX_RATE * self.dt), SUPPORT_MAX_RATE * self.dt)
+        plan.left_z_offset = min(max(plan.left_z_offset + step, -0.03), PAD_HOVER)
 
     def _pause(self, plan: _EnvPlan) -> None:
         plan.pause_left = plan.style.pauses[plan.pauses_used % len(plan.style.pauses)]

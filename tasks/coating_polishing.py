@@ -52,6 +52,7 @@ from .process_controller import (ACTION_DIM, I_FORCE, I_SPINDLE, I_VACUUM, Proce
                                  sanitize)
 from .process_sim import HoleBandGeometry, ProcessRates, RoughnessLaw, SurfaceRegion, smooth_field
 from .arm_ik import ArmIK
+from .contact_meter import ContactMeter
 from .robots import HEAD_STIFFNESS
 from .stage_tracker import StageTracker
 from .task_config import load_task_config
@@ -164,10 +165,10 @@ class CoatingPolishingEnv(BaseEnv):
         self.acc = z(12)                           # per-stage accumulators (see _stage_acc_names)
         self.timers = z(3)                         # in-band hold, leave-region, lifted hold (s)
         self.ref_ready = torch.zeros(N, dtype=torch.bool, device=d)
+        self.face_prev = z(3)                      # m, disc face centre at the last step (cabin frame)
         self.activity = torch.zeros(N, S, dtype=torch.bool, device=d)
         self.last_action = z(ACTION_DIM)
-        self._head_force_sum = z(3)
-        self._substeps = 0
+        self._contacts = None
         self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
 
     # ------------------------------------------------------------------ episodes
@@ -289,8 +290,7 @@ class CoatingPolishingEnv(BaseEnv):
         self._init_refs()
         pos, rot, grip = self.controller.step(a, self.force_meas)
         self.last_action = a
-        self._head_force_sum.zero_()
-        self._substeps = 0
+        self.contacts.clear()
         super()._step_action(self._robot_actions(pos, rot, grip))
         self._after_control(a)
         return a
@@ -302,6 +302,7 @@ class CoatingPolishingEnv(BaseEnv):
             rot = torch.stack([quaternion_to_matrix(self.left.tcp.pose.q), quaternion_to_matrix(self.right.tcp_pose.q)], 1)
             idx = need.nonzero().squeeze(1)
             self.controller.reset(idx, pos[idx], rot[idx])
+            self.face_prev[idx] = self.to_cabin(self.disc_face())[idx]
             self.ref_ready[idx] = True
 
     def _robot_actions(self, pos, rot, grip) -> dict:
@@ -323,8 +324,33 @@ class CoatingPolishingEnv(BaseEnv):
         self.sim_time += 1.0 / self.cfg.sim_freq
 
     def _after_simulation_step(self):
-        self._head_force_sum += self.scene.get_pairwise_contact_forces(self.right.head_link, self.cabin_link)
-        self._substeps += 1
+        self.contacts.accumulate()
+
+    @property
+    def contacts(self) -> ContactMeter:
+        """Substep-averaged contact forces of the pairs the task measures (built on first use)."""
+        if self._contacts is None:
+            left, hand = self.left, self.left.robot.links_map["panda_hand"]
+            self._contacts = ContactMeter(self.scene, {
+                "head": (self.right.head_link, self.cabin_link),
+                "finger1_cabin": (left.finger1_link, self.cabin_link),
+                "finger2_cabin": (left.finger2_link, self.cabin_link),
+                "hand_cabin": (hand, self.cabin_link),
+                "finger1_vacuum": (left.finger1_link, self.vacuum),
+                "finger2_vacuum": (left.finger2_link, self.vacuum),
+            }, self.device)
+        return self._contacts
+
+    def _grasping_vacuum(self, forces: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N,) both fingers push on the vacuum (>= 0.5 N, within 85 deg of the closing direction)."""
+        ok = []
+        for key, link, sign in (("finger1_vacuum", self.left.finger1_link, 1.0),
+                                ("finger2_vacuum", self.left.finger2_link, -1.0)):
+            f = forces[key]
+            opening = sign * quaternion_to_matrix(link.pose.q)[:, :, 1]
+            cos = (f * opening).sum(-1) / (torch.linalg.norm(f, dim=-1) * torch.linalg.norm(opening, dim=-1)).clamp(min=1e-9)
+            ok.append((torch.linalg.norm(f, dim=-1) >= 0.5) & (cos >= math.cos(math.radians(85))))
+        return ok[0] & ok[1]
 
     def _after_control(self, a: torch.Tensor):
         cfg, dt = self.cfg, self.cfg.dt
@@ -336,21 +362,23 @@ class CoatingPolishingEnv(BaseEnv):
         uv, height = cabin_scene.surface_coords(face_c, panel["radius"])
         _, n_c = cabin_scene.surface_point(uv, panel["radius"])
         n_w = self.to_world(n_c, vec=True)
-        f_vec = self._head_force_sum / max(self._substeps, 1)
+        forces = self.contacts.read()
+        f_vec = forces["head"]
         g = torch.Generator(device="cpu").manual_seed(int(self._episode_seed[0]) * 100003 + int(self.elapsed_steps[0]))
         noise = torch.randn(N, generator=g).to(d) * tool["force_noise"]
         f_true = (f_vec * n_w).sum(-1).abs()
         self.force_meas = torch.where(f_true > 1e-3, (f_true + noise).clamp(min=0.0), torch.zeros_like(f_true))
-        rel_v = self.right.head_link.linear_velocity - self.cabin_link.linear_velocity
-        tang = rel_v - (rel_v * n_w).sum(-1, keepdim=True) * n_w
-        self.feed_meas = torch.linalg.norm(tang, dim=-1)
+        # feed = tangential displacement of the disc face over the step, in the cabin frame (the
+        # instantaneous link velocity at the step's end under-reads the PD arm's stop-and-go motion)
+        disp = face_c - self.face_prev
+        tang = disp - (disp * n_c).sum(-1, keepdim=True) * n_c
+        self.feed_meas = torch.linalg.norm(tang, dim=-1) / dt
+        self.face_prev = face_c
         rpm = self.controller.spindle_rpm
         touching = (height < tool["contact_gap"]) & (self.force_meas > TOUCH_FORCE)
         spinning = rpm > SPINDLE_ON_RPM
         # left support on the pad
-        sup = torch.zeros(N, 3, device=d)
-        for link in (self.left.finger1_link, self.left.finger2_link, self.left.robot.links_map["panda_hand"]):
-            sup += self.scene.get_pairwise_contact_forces(link, self.cabin_link)
+        sup = forces["finger1_cabin"] + forces["finger2_cabin"] + forces["hand_cabin"]
         self.support_force = torch.linalg.norm(sup, dim=-1)
         pad_top = torch.tensor([*panel["pad_center"], panel["pad_top_z"]], device=d).repeat(N, 1)
         near_pad = torch.linalg.norm(self.to_cabin(self.left.tcp.pose.p) - pad_top, dim=-1) < 0.05
@@ -383,7 +411,7 @@ class CoatingPolishingEnv(BaseEnv):
             engaged = mine & in_region & self.controller.process_mode & (height < 0.02)
             self._accumulate_polish(mine, polishing, engaged, edge, st, a)
         # --- vacuum
-        grasped = self.left.is_grasping(self.vacuum)
+        grasped = self._grasping_vacuum(forces)
         holder_top = cfg["layout"]["holder_height"]
         lifted = grasped & (self.vacuum.pose.p[:, 2] > holder_top + LIFT_MARGIN)
         vac_on = grasped & (a[:, I_VACUUM] > 0)
@@ -572,7 +600,7 @@ class CoatingPolishingEnv(BaseEnv):
             for k, v in region.state_tensors().items():
                 parts[f"{name}.{k}"] = v
         for k in ("law_params", "force_meas", "feed_meas", "support_force", "vib_hist", "vibration", "excite_amp",
-                  "sim_time", "counters", "acc", "timers", "ref_ready", "activity", "last_action"):
+                  "sim_time", "counters", "acc", "timers", "ref_ready", "face_prev", "activity", "last_action"):
             parts[k] = getattr(self, k)
         return {k: v.reshape(self.num_envs, -1).float() for k, v in parts.items()}
 

@@ -84,6 +84,7 @@ HEAD_TRAVEL = 0.03  # m, head can be pushed back this far into the body
 # origin at the flange panda_link8, rotated like panda_hand).
 BODY_RADIUS, BODY_LENGTH, BODY_MASS = 0.035, 0.10, 1.0
 HEAD_RADIUS, HEAD_THICKNESS, HEAD_MASS = 0.015, 0.01, 0.15
+HEAD_CROWN = 0.0008  # m, disc rim below the face centre (tilt tolerance ~ 0.05 rad)
 TCP_OFFSET = 0.135  # flange -> uncompressed disc face (body ends at 0.10)
 
 REST_QPOS_ARM = [0.0, np.pi / 8, 0.0, -np.pi * 5 / 8, 0.0, np.pi * 3 / 4, np.pi / 4]
@@ -155,6 +156,35 @@ def _prism_obj(radius: float, length: float, n: int = 24) -> str:
     text = "\n".join(lines) + "\n"
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     path = cache_dir() / f"prism-{digest}.obj"
+    _write_atomic(path, text)
+    return str(path)
+
+
+def _crowned_disc_obj(radius: float, thickness: float, crown: float, n: int = 24, rings: int = 3) -> str:
+    """Store a polishing disc centred at the origin (axis z, spanning z in [-t/2, t/2]) whose +z face
+    is crowned: its rim sits ``crown`` m below the face centre. Returns the OBJ path.
+
+    The crown keeps the contact patch off the sharp rim when the disc tilts slightly against the
+    surface, so the rim cannot snag on the internal edges between the panel's collision boxes.
+    """
+    ang = np.arange(n) * 2 * np.pi / n
+    verts = [(radius * np.cos(a), radius * np.sin(a), -thickness / 2) for a in ang]  # back ring
+    for k in range(rings, 0, -1):                                                      # rim -> inner
+        r, z = radius * k / rings, thickness / 2 - crown * (k / rings) ** 2
+        verts += [(r * np.cos(a), r * np.sin(a), z) for a in ang]
+    verts.append((0.0, 0.0, thickness / 2))
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts]
+    ring = lambda k, i: k * n + (i % n) + 1   # 1-based OBJ index; ring 0 = back
+    lines.append("f " + " ".join(str(ring(0, i)) for i in reversed(range(n))))
+    for k in range(rings):
+        for i in range(n):
+            lines.append(f"f {ring(k, i)} {ring(k, i + 1)} {ring(k + 1, i + 1)} {ring(k + 1, i)}")
+    centre = len(verts)
+    for i in range(n):
+        lines.append(f"f {ring(rings, i)} {ring(rings, i + 1)} {centre}")
+    text = "\n".join(lines) + "\n"
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    path = cache_dir() / f"disc-{digest}.obj"
     _write_atomic(path, text)
     return str(path)
 
@@ -267,7 +297,7 @@ def _spindle_xml(visuals: bool) -> ET.Element:
         _add_cylinder(head, "visual", 0.006, stem, -HEAD_THICKNESS - stem / 2,
                       color=(0.3, 0.3, 0.3, 1.0))
     _add_cylinder(head, "collision", 0, 0, -HEAD_THICKNESS / 2,
-                  mesh=_prism_obj(HEAD_RADIUS, HEAD_THICKNESS))
+                  mesh=_crowned_disc_obj(HEAD_RADIUS, HEAD_THICKNESS, HEAD_CROWN))
     r2, h2 = HEAD_RADIUS**2, HEAD_THICKNESS**2
     _add_inertial(head, HEAD_MASS, -HEAD_THICKNESS / 2,
                   HEAD_MASS * (3 * r2 + h2) / 12, HEAD_MASS * r2 / 2)

@@ -1,0 +1,169 @@
+"""Scripted-expert demonstrations: ``python -m srdp_bench.demos --task coating --n N --out DIR [--seed S]``.
+
+Writes ``DIR/<task>_expert.h5`` + ``.json`` in ManiSkill's trajectory format (``RecordEpisode``: obs,
+actions, env_states, success, fail per ``traj_<k>``) and adds to every trajectory, aligned with
+``obs`` (length T+1, entry 0 = the reset observation):
+
+* ``stage`` (T+1,) int64: the true stage index (``len(stage_names)`` once the workflow is done);
+* ``activity`` (T+1, S) bool: which stages' activity the robot was doing;
+* ``process`` (T+1, K) float32: the process signals, columns named by the dataset's
+  ``names`` attribute and ``json["process_signals"]`` (N, m/s, rpm, N, m).
+
+The JSON's ``env_info.env_id`` is module-qualified (``srdp_bench.tasks:CoatingPolishing-v1``) so
+``python -m mani_skill.trajectory.replay_trajectory --traj-path DIR/<task>_expert.h5 --use-env-states``
+finds the env. Episode seeds are ``seed, seed+1, ...``; by default only successful episodes are
+kept, until ``n`` are saved (at most ``max_attempts`` episodes). The same seed gives the same files.
+Both files appear only when the run finishes (written under a temporary name, then renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import tyro
+from tqdm import tqdm
+
+from srdp_bench.eval import TASK_ENV_IDS
+
+PROCESS_SIGNALS = ("force", "feed", "spindle_rpm", "support_force", "vibration")
+PROCESS_UNITS = ("N", "m/s", "rpm", "N", "m")
+ENV_MODULE = "srdp_bench.tasks"
+
+
+@dataclass
+class DemoConfig:
+    """Options of ``python -m srdp_bench.demos``."""
+
+    task: str = "coating"
+    """task name (valid: coating)"""
+    n: int = 10
+    """number of demonstrations to save"""
+    out: Path = Path("demos")
+    """output directory"""
+    seed: int = 0
+    """first episode seed; episode k uses seed + k"""
+    keep_failed: bool = False
+    """also save episodes in which some stage failed"""
+    max_attempts: int = 0
+    """stop after this many episodes (0: 2 n)"""
+
+    def __post_init__(self):
+        if self.task not in TASK_ENV_IDS:
+            raise ValueError(f"unknown task {self.task!r}; valid: {', '.join(TASK_ENV_IDS)}")
+        if self.n < 1:
+            raise ValueError(f"--n must be >= 1, got {self.n}")
+        if self.max_attempts < 0:
+            raise ValueError(f"--max-attempts must be >= 0, got {self.max_attempts}")
+
+
+def _labels(info: dict) -> tuple[int, np.ndarray, np.ndarray]:
+    stage = int(info["stage"][0])
+    activity = info["activity"][0].cpu().numpy().astype(bool)
+    process = np.array([float(info[k][0]) for k in PROCESS_SIGNALS], dtype=np.float32)
+    return stage, activity, process
+
+
+def _expert_for(task: str, env, seed: int):
+    from srdp_bench.tasks.coating_expert import CoatingExpert
+    experts = {"coating": CoatingExpert}
+    return experts[task](env, seed=seed)
+
+
+def record(cfg: DemoConfig) -> Path:
+    """Run the expert and write the demonstration files; returns the .h5 path."""
+    import srdp_bench.tasks  # noqa: F401  (registers the envs)
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    name = f"{cfg.task}_expert"
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    tmp_name = f".partial-{name}-{os.getpid()}"
+    env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none",
+                   reward_mode="sparse")
+    env = RecordEpisode(env, str(cfg.out), save_trajectory=True, trajectory_name=tmp_name, save_video=False,
+                        record_env_state=True, save_on_reset=False, source_type="scripted_expert",
+                        source_desc=f"srdp-bench scripted expert for {cfg.task}")
+    stage_names = list(env.unwrapped.stage_names)
+    attempts = cfg.max_attempts or 2 * cfg.n
+    saved: list[dict] = []
+    bar = tqdm(total=cfg.n, desc=f"demos {cfg.task}", unit="demo")
+    try:
+        for k in range(attempts):
+            if len(saved) >= cfg.n:
+                break
+            seed = cfg.seed + k
+            obs, info = env.reset(seed=seed)
+            expert = _expert_for(cfg.task, env.unwrapped, seed)
+            stage, act, proc = [], [], []
+            s, a, p = _labels(info)
+            stage.append(s), act.append(a), proc.append(p)
+            while True:
+                obs, _, term, trunc, info = env.step(expert.act(obs, info))
+                s, a, p = _labels(info)
+                stage.append(s), act.append(a), proc.append(p)
+                if bool(term.any()) or bool(trunc.any()):
+                    break
+            ok = bool(info["success"][0])
+            keep = ok or cfg.keep_failed
+            env.flush_trajectory(save=keep)
+            if keep:
+                saved.append(dict(seed=seed, success=ok, stage=np.array(stage, dtype=np.int64),
+                                  activity=np.stack(act), process=np.stack(proc),
+                                  stage_success={n: bool(info["stage_success"][0, i]) for i, n in enumerate(stage_names)}))
+                bar.update(1)
+            bar.set_postfix(tried=k + 1)
+    finally:
+        bar.close()
+        env.close()
+    tmp_h5, tmp_json = cfg.out / f"{tmp_name}.h5", cfg.out / f"{tmp_name}.json"
+    _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version)
+    final_h5, final_json = cfg.out / f"{name}.h5", cfg.out / f"{name}.json"
+    os.replace(tmp_h5, final_h5)
+    os.replace(tmp_json, final_json)
+    if len(saved) < cfg.n:
+        print(f"warning: saved {len(saved)} of {cfg.n} demonstrations in {attempts} episodes", file=sys.stderr)
+    return final_h5
+
+
+def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: list[str], task_version: str) -> None:
+    meta = json.loads(json_path.read_text())
+    with h5py.File(h5_path, "a") as f:
+        for k, (ep, row) in enumerate(zip(meta["episodes"], saved)):
+            group = f[f"traj_{ep['episode_id']}"]
+            n_obs = len(group["actions"]) + 1
+            if len(row["stage"]) != n_obs:
+                raise RuntimeError(f"label length {len(row['stage'])} != {n_obs} observations in traj_{ep['episode_id']}")
+            group.create_dataset("stage", data=row["stage"])
+            group.create_dataset("activity", data=row["activity"])
+            ds = group.create_dataset("process", data=row["process"])
+            ds.attrs["names"] = list(PROCESS_SIGNALS)
+            ep.update(stage_success=row["stage_success"], workflow_success=row["success"])
+    env_id = meta["env_info"]["env_id"]
+    if ":" not in env_id:
+        meta["env_info"]["env_id"] = f"{ENV_MODULE}:{env_id}"
+    meta.update(stage_names=stage_names, process_signals=dict(zip(PROCESS_SIGNALS, PROCESS_UNITS)),
+                task_version=task_version, labels_aligned_with="obs")
+    json_path.write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def main(cfg: DemoConfig) -> int:
+    path = record(cfg)
+    print(f"wrote {path} and {path.with_suffix('.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    try:
+        config = tyro.cli(DemoConfig)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(main(config))
