@@ -39,6 +39,7 @@ from importlib.metadata import PackageNotFoundError, version as _pkg_version
 from pathlib import Path
 from typing import Annotated, Any
 
+import torch
 import tyro
 
 #: task name (``--task``) -> gymnasium env id. The one place that names the tasks.
@@ -326,6 +327,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:
         print(f"srdp_bench.bench: {e}", file=sys.stderr)
         return 2
+    # One env on the CPU backend: intra-op threads only add overhead to its many tiny tensor ops
+    # (same setting for both envs, and the same as the eval and demos CLIs).
+    torch.set_num_threads(1)
     run(cfg)
     return 0
 

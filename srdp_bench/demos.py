@@ -124,12 +124,34 @@ def record(cfg: DemoConfig) -> Path:
         env.close()
     tmp_h5, tmp_json = cfg.out / f"{tmp_name}.h5", cfg.out / f"{tmp_name}.json"
     _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version)
+    packed = cfg.out / f"{tmp_name}.packed.h5"
+    _compressed_copy(tmp_h5, packed)
+    tmp_h5.unlink()
     final_h5, final_json = cfg.out / f"{name}.h5", cfg.out / f"{name}.json"
-    os.replace(tmp_h5, final_h5)
+    os.replace(packed, final_h5)
     os.replace(tmp_json, final_json)
     if len(saved) < cfg.n:
         print(f"warning: saved {len(saved)} of {cfg.n} demonstrations in {attempts} episodes", file=sys.stderr)
     return final_h5
+
+
+def _compressed_copy(src: Path, dst: Path) -> None:
+    """Copy an HDF5 file with gzip+shuffle on every array (the per-cell task state in env_states
+    changes slowly, so this shrinks a demo file several times; readers need no change)."""
+    def copy(g_src, g_dst):
+        for key, item in g_src.items():
+            if isinstance(item, h5py.Group):
+                copy(item, g_dst.create_group(key, track_order=True))
+            else:
+                data = item[()]
+                big = getattr(data, "size", 1) >= 256
+                ds = g_dst.create_dataset(key, data=data, compression="gzip" if big else None,
+                                          compression_opts=4 if big else None, shuffle=big)
+                ds.attrs.update(item.attrs)
+        g_dst.attrs.update(g_src.attrs)
+
+    with h5py.File(src, "r") as fs, h5py.File(dst, "w", track_order=True) as fd:
+        copy(fs, fd)
 
 
 def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: list[str], task_version: str) -> None:

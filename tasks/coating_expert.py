@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from mani_skill.utils.geometry.rotation_conversions import matrix_to_axis_angle, quaternion_to_matrix
 
 from . import cabin_scene
+from .rotations import matrix_to_axis_angle, quat_to_matrix
 from .process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, I_VACUUM, SL_P_LEFT,
                                  SL_P_RIGHT, SL_R_LEFT, SL_R_RIGHT)
 
@@ -51,8 +51,8 @@ class OperatorStyle:
     def draw(rng: np.random.Generator, stage_force_band: tuple[float, float]) -> "OperatorStyle":
         lo, hi = stage_force_band
         return OperatorStyle(
-            force=float(rng.uniform(lo + 0.25 * (hi - lo), lo + 0.55 * (hi - lo))),
-            feed_error=float(rng.uniform(-0.08, 0.08)),
+            force=float(rng.uniform(lo + 0.3 * (hi - lo), lo + 0.6 * (hi - lo))),
+            feed_error=float(rng.uniform(-0.05, 0.05)),
             drift_amp=float(rng.uniform(0.0, 0.05)),
             drift_period=float(rng.uniform(4.0, 9.0)),
             directions=tuple(int(x) for x in rng.choice([-1, 1], size=2)),
@@ -73,6 +73,7 @@ class _EnvPlan:
     travelled: float = 0.0
     left_z_offset: float = 0.0
     support_filt: float = 0.0
+    t_close: float = 0.0
     grasp_offset: torch.Tensor | None = None
     clean_idx: int = 0
     clean_phase: float = 0.0
@@ -81,14 +82,35 @@ class _EnvPlan:
     log: list = field(default_factory=list)
 
 
-class CoatingExpert:
-    """State-machine expert. ``env`` is the unwrapped CoatingPolishingEnv; ``seed`` drives the style."""
+# Deliberate mistakes for tests and failure-signal demos: name -> what the expert does wrong.
+FAULTS = {
+    "no_stabilisation": "never presses the pad; polishes once the stabilisation stage has ended",
+    "slow_feed": "feeds at 0.4x the iso-roughness feed (off the curve: too smooth), one pass",
+    "chatter": "normal-force command jumps between the force band's ends every 2 steps",
+    "edge_cut": "runs the path with the disc centre 3 mm from the hole edge",
+    "clean_first": "after stabilisation grasps the vacuum and cleans before any polishing",
+}
+SLOW_FEED_FACTOR = 0.4
+EDGE_CUT_OFFSET = 0.003    # m, disc centre to hole edge under the edge_cut fault
 
-    def __init__(self, env, seed: int = 0):
+
+class CoatingExpert:
+    """State-machine expert. ``env`` is the unwrapped CoatingPolishingEnv; ``seed`` drives the style.
+
+    ``faults``: names from ``FAULTS`` that make the expert err on purpose (default none).
+    """
+
+    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = ()):
+        unknown = [f for f in faults if f not in FAULTS]
+        if unknown:
+            raise ValueError(f"unknown expert faults {unknown}; valid: {', '.join(FAULTS)}")
+        self.faults = frozenset(faults)
         self.env = env
         self.seed = seed
         self.dt = env.cfg.dt
         self.polish_stages = [s for s in env.cfg.stages if s.kind == "polish"]
+        self._curves: dict[tuple[str, float], tuple[torch.Tensor, torch.Tensor]] = {}  # offset curves, sampled
+        self._left_down_rotvec = matrix_to_axis_angle(LEFT_DOWN.unsqueeze(0))[0]
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -113,29 +135,31 @@ class CoatingExpert:
         uv = region.geometry.offset_point(torch.tensor([phase]), offset)
         R = self.env.cfg["panel"]["radius"]
         p_c, n_c = cabin_scene.surface_point(uv, R, lift)
-        pose = self.env.cabin.pose  # mount root: the cabin's rest pose, not its vibrating body
-        Rw = quaternion_to_matrix(pose.q[i:i + 1])[0]
-        return (Rw @ p_c[0]) + pose.p[i], Rw @ n_c[0]
+        Rw, origin = self._root_R[i], self._root_p[i]
+        return (Rw @ p_c[0]) + origin, Rw @ n_c[0]
 
     def _pad_point(self, i: int, lift: float):
         panel = self.env.cfg["panel"]
         p_c = torch.tensor([*panel["pad_center"], panel["pad_top_z"] + lift])
-        pose = self.env.cabin.pose  # mount root: the cabin's rest pose, not its vibrating body
-        Rw = quaternion_to_matrix(pose.q[i:i + 1])[0]
-        return Rw @ p_c + pose.p[i]
+        return self._root_R[i] @ p_c + self._root_p[i]
 
     def _nearest_phase(self, i: int, region, offset: float) -> float:
         """Phase of the offset-curve point nearest to env i's commanded tool reference (surface coords)."""
         R = self.env.cfg["panel"]["radius"]
         face = self.env.to_cabin(self.env.controller.ref_pos[:, 1])[i:i + 1]
         uv, _ = cabin_scene.surface_coords(face, R)
-        phases = torch.arange(256) / 256.0
-        pts = region.geometry.offset_point(phases, offset)
+        key = (region.name, round(offset, 6))
+        if key not in self._curves:
+            phases = torch.arange(256) / 256.0
+            self._curves[key] = (phases, region.geometry.offset_point(phases, offset))
+        phases, pts = self._curves[key]
         return float(phases[torch.linalg.norm(pts - uv, dim=-1).argmin()])
 
     def _feed(self, plan: _EnvPlan, st) -> float:
         law, s = self.env.law, plan.style
         v = law.feed_for(st["target_ra"], s.force, st["spindle_rpm"], st["stage_factor"]) * (1 + s.feed_error)
+        if "slow_feed" in self.faults:
+            v *= SLOW_FEED_FACTOR
         v *= 1 + s.drift_amp * math.sin(2 * math.pi * plan.t / s.drift_period)
         lo, hi = st["feed_band"]
         return float(min(max(v, lo * 1.05), hi * 0.95))
@@ -144,6 +168,9 @@ class CoatingExpert:
     def act(self, obs=None, info=None) -> torch.Tensor:
         env = self.env
         N = env.num_envs
+        # targets are placed relative to the mount root, the cabin's rest pose (not its vibrating body)
+        root = env.cabin.pose
+        self._root_R, self._root_p = quat_to_matrix(root.q).cpu(), root.p.cpu()
         a = torch.zeros(N, ACTION_DIM)
         for i in range(N):
             a[i] = self._act_one(i)
@@ -153,8 +180,7 @@ class CoatingExpert:
         env, plan, dt = self.env, self.plans[i], self.dt
         s = plan.style
         a = torch.zeros(ACTION_DIM)
-        down = LEFT_DOWN
-        a[SL_R_LEFT] = matrix_to_axis_angle(down.unsqueeze(0))[0]
+        a[SL_R_LEFT] = self._left_down_rotvec
         left_tcp = env.left.tcp.pose.p[i].cpu()
         right_ready = env.controller.ref_pos[i, 1].cpu()
         a[SL_P_LEFT] = left_tcp
@@ -167,7 +193,10 @@ class CoatingExpert:
         support = float(env.support_force[i])
 
         # ---- stabilisation: press the pad with the preferred force and keep it during polishing
-        if plan.phase in ("stab_approach", "stab_press") or plan.phase.startswith(("sq_", "ci_")):
+        if "no_stabilisation" in self.faults:
+            if plan.phase == "stab_approach" and int(env.tracker.stage[i]) >= 1:
+                plan.phase = "sq_approach"
+        elif plan.phase in ("stab_approach", "stab_press") or plan.phase.startswith(("sq_", "ci_")):
             if plan.phase == "stab_approach":
                 target = self._pad_point(i, PAD_HOVER)
                 a[SL_P_LEFT] = target
@@ -181,7 +210,7 @@ class CoatingExpert:
                 a[SL_P_LEFT] = self._pad_point(i, plan.left_z_offset)
                 a[I_GRIP] = 1.0
                 if plan.phase == "stab_press" and int(env.tracker.stage[i]) >= 1:
-                    plan.phase = "sq_approach"
+                    plan.phase = "grasp_release" if "clean_first" in self.faults else "sq_approach"
                     self._pause(plan)
         if plan.phase.startswith(("sq_", "ci_")):
             k = 0 if plan.phase.startswith("sq_") else 1
@@ -222,6 +251,8 @@ class CoatingExpert:
         region = env.regions[st["region"]]
         prefix = "sq_" if k == 0 else "ci_"
         offset = st["band"][0] + 0.6 * (st["band"][1] - st["band"][0]) + s.offset_jitter[k]
+        if "edge_cut" in self.faults:
+            offset = EDGE_CUT_OFFSET
         perim = region.geometry.perimeter(offset)
         step = plan.phase[len(prefix):]
         tcp = env.controller.ref_pos[i, 1].cpu()
@@ -251,7 +282,11 @@ class CoatingExpert:
             a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
             a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
             a[I_FORCE], a[I_FEED] = s.force, v
-            if plan.travelled >= s.loops * perim:
+            if "chatter" in self.faults:
+                lo, hi = st["force_band"]
+                a[I_FORCE] = hi if int(plan.t / self.dt) // 2 % 2 else lo
+            loops = 1.2 if "slow_feed" in self.faults else s.loops
+            if plan.travelled >= loops * perim:
                 plan.phase = prefix + "lift"
         elif step == "lift":
             p, n = self._region_point(i, region, plan.path_phase, offset, 0.05)
@@ -298,7 +333,9 @@ class CoatingExpert:
         elif step == "lift":
             target = handle + torch.tensor([0.0, 0.0, 0.15])
             a[SL_P_LEFT], a[I_GRIP] = target, 1.0
-            if int(env.tracker.stage[i]) >= 4:
+            plan.t_close += self.dt
+            cleaning_early = "clean_first" in self.faults and plan.t_close > 1.6
+            if int(env.tracker.stage[i]) >= 4 or cleaning_early:
                 plan.phase = "clean_move"
                 plan.clean_idx = 0
                 plan.grasp_offset = left_tcp - vac

@@ -25,8 +25,12 @@ Info: true stage and per-stage results (``stage``, ``stage_done``, ``stage_succe
 measurement points, ``coverage_<region>``, ``dust_fraction``) and the action counters
 (``action_nonfinite``, ``action_clipped``; cumulative per episode). ``success`` = workflow done
 with every stage successful, ``fail`` = workflow done otherwise; either terminates.
-Contact forces come from SAPIEN contacts (``scene.get_pairwise_contact_forces``), averaged over the
-physics substeps of a control step, plus Gaussian sensor noise.
+Contact forces come from SAPIEN contacts (``tasks/contact_meter.py``: every measured body pair in
+one pass over the contact list per physics substep), averaged over the substeps of a control step,
+plus Gaussian sensor noise on the polishing force. The feed is the disc face's tangential
+displacement over the control step in the cabin frame, divided by dt.
+Every reset rebuilds the scene by default (``reconfiguration_freq=1``) so that an episode does not
+depend on the one before it.
 Randomised per episode (episode seed): cabin x/y/yaw, holder position, initial coating roughness
 field, the true law's C and exponents, per-cell noise.
 """
@@ -42,10 +46,9 @@ import torch
 from gymnasium.utils import seeding
 from gymnasium.vector.utils import batch_space
 from mani_skill.envs.sapien_env import BaseEnv
-from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion, quaternion_to_matrix
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
-from mani_skill.utils.structs.types import SimConfig
+from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from . import cabin_scene
 from .process_controller import (ACTION_DIM, I_FORCE, I_SPINDLE, I_VACUUM, ProcessController, action_bounds,
@@ -54,6 +57,7 @@ from .process_sim import HoleBandGeometry, ProcessRates, RoughnessLaw, SurfaceRe
 from .arm_ik import ArmIK
 from .contact_meter import ContactMeter
 from .robots import HEAD_STIFFNESS
+from .rotations import matrix_to_quat, quat_to_matrix
 from .stage_tracker import StageTracker
 from .task_config import load_task_config
 
@@ -90,6 +94,9 @@ class CoatingPolishingEnv(BaseEnv):
                                 p["ra_unit"])
         self.rates = ProcessRates(p["preston"], p["relax_depth"], p["dust_per_um"], self.cfg["vacuum"]["pickup_rate"])
         self._np_random_seeded = False
+        # Rebuild the scene on every reset: PhysX keeps contact caches across teleports, so without
+        # this an episode would depend on the one before it (pass 0 for faster, history-dependent resets).
+        kwargs.setdefault("reconfiguration_freq", 1)
         kwargs.setdefault("control_mode", "pd_joint_pos")
         if kwargs["control_mode"] != "pd_joint_pos":
             raise ValueError("CoatingPolishing-v1 runs its own process controller; control_mode must be 'pd_joint_pos'")
@@ -102,7 +109,10 @@ class CoatingPolishingEnv(BaseEnv):
     # ------------------------------------------------------------------ configuration
     @property
     def _default_sim_config(self):
-        return SimConfig(sim_freq=self.cfg.sim_freq, control_freq=self.cfg.control_freq)
+        phys = self.cfg["physics"]
+        return SimConfig(sim_freq=self.cfg.sim_freq, control_freq=self.cfg.control_freq,
+                         scene_config=SceneConfig(contact_offset=phys["contact_offset"],
+                                                  solver_position_iterations=phys["solver_position_iterations"]))
 
     @property
     def _default_sensor_configs(self):
@@ -169,7 +179,15 @@ class CoatingPolishingEnv(BaseEnv):
         self.activity = torch.zeros(N, S, dtype=torch.bool, device=d)
         self.last_action = z(ACTION_DIM)
         self._contacts = None
+        self._sim_version = 0                      # bumped whenever the physics state changes
+        self._frame_cache = None
+        self._mount_target = None                  # last mount drive target sent (m), to skip repeats
         self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
+        panel = self.cfg["panel"]
+        self._pad_top = torch.tensor([[*panel["pad_center"], panel["pad_top_z"]]], device=d)   # cabin frame (1, 3)
+        self._grasp_idx = next(s.index for s in self.cfg.stages if s.kind == "grasp")
+        self._clean_idx = next(s.index for s in self.cfg.stages if s.kind == "clean")
+        self._false = torch.zeros(N, dtype=torch.bool, device=d)
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed=None, options=None):
@@ -180,7 +198,9 @@ class CoatingPolishingEnv(BaseEnv):
             self._np_random_seeded = True
         elif self._np_random_seeded:
             seed = [int(s) for s in self._np_random.integers(0, 2**31 - 1, size=self.num_envs)]
-        return super().reset(seed=seed, options=options)
+        out = super().reset(seed=seed, options=options)
+        self._init_refs()   # pose references valid right after reset (poses are fetched by now on GPU too)
+        return out
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         n = len(env_idx)
@@ -242,23 +262,32 @@ class CoatingPolishingEnv(BaseEnv):
         for t in (self.force_meas, self.feed_meas, self.support_force, self.vib_hist, self.vibration, self.excite_amp,
                   self.sim_time, self.counters, self.acc, self.timers, self.activity, self.last_action):
             t[env_idx] = 0
-        self.ref_ready[env_idx] = False
+        self.ref_ready[env_idx] = False         # references start from the TCP poses at the first step
+        self.controller.reset(env_idx)
+        self._sim_version += 1
+        self._mount_target = "rest"
 
     # ------------------------------------------------------------------ geometry helpers
     def cabin_pose(self) -> Pose:
         return self.cabin_link.pose
 
+    def cabin_frame(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cabin body rotation (N, 3, 3) and origin (N, 3) in world, cached until the physics state changes."""
+        if self._frame_cache is None or self._frame_cache[0] != self._sim_version:
+            pose = self.cabin_link.pose
+            self._frame_cache = (self._sim_version, quat_to_matrix(pose.q), pose.p)
+        return self._frame_cache[1], self._frame_cache[2]
+
     def to_cabin(self, p_world: torch.Tensor) -> torch.Tensor:
         """World points (N, 3) -> cabin frame (N, 3)."""
-        pose = self.cabin_link.pose
-        R = quaternion_to_matrix(pose.q)
-        return ((p_world - pose.p).unsqueeze(1) @ R).squeeze(1)
+        R, p = self.cabin_frame()
+        return ((p_world - p).unsqueeze(1) @ R).squeeze(1)
 
     def to_world(self, p_cabin: torch.Tensor, vec: bool = False) -> torch.Tensor:
-        pose = self.cabin_link.pose
-        R = quaternion_to_matrix(pose.q)
+        """Cabin-frame points (N, 3) -> world; ``vec`` rotates only (directions)."""
+        R, p = self.cabin_frame()
         out = (R @ p_cabin.unsqueeze(-1)).squeeze(-1)
-        return out if vec else out + pose.p
+        return out if vec else out + p
 
     @property
     def left(self):
@@ -271,7 +300,7 @@ class CoatingPolishingEnv(BaseEnv):
     def disc_face(self) -> torch.Tensor:
         """World position (N, 3) of the (compressed) disc face centre."""
         tcp = self.right.tcp_pose
-        axis = quaternion_to_matrix(tcp.q)[:, :, 2]
+        axis = quat_to_matrix(tcp.q)[:, :, 2]
         return tcp.p - axis * self.right.head_compression.unsqueeze(-1)
 
     # ------------------------------------------------------------------ stepping
@@ -299,17 +328,18 @@ class CoatingPolishingEnv(BaseEnv):
         need = ~self.ref_ready
         if need.any():
             pos = torch.stack([self.left.tcp.pose.p, self.right.tcp_pose.p], 1)
-            rot = torch.stack([quaternion_to_matrix(self.left.tcp.pose.q), quaternion_to_matrix(self.right.tcp_pose.q)], 1)
+            rot = torch.stack([quat_to_matrix(self.left.tcp.pose.q), quat_to_matrix(self.right.tcp_pose.q)], 1)
             idx = need.nonzero().squeeze(1)
-            self.controller.reset(idx, pos[idx], rot[idx])
+            self.controller.start_references(idx, pos[idx], rot[idx])
             self.face_prev[idx] = self.to_cabin(self.disc_face())[idx]
             self.ref_ready[idx] = True
 
     def _robot_actions(self, pos, rot, grip) -> dict:
         out = {}
+        quats = matrix_to_quat(rot)   # (N, 2, 4)
         for i, (key, agent) in enumerate(self.agent.agents_dict.items()):
-            base = agent.robot.pose.p
-            target = Pose.create_from_pq(pos[:, i] - base, matrix_to_quaternion(rot[:, i]))
+            base = agent.robot.pose.p   # arm roots are fixed and unrotated (layout.*_base)
+            target = Pose.create_from_pq(pos[:, i] - base, quats[:, i])
             cmd = self.arm_ik[i].solve(target)
             if i == 0:
                 cmd = torch.cat([cmd, grip.unsqueeze(1)], dim=1)
@@ -318,12 +348,20 @@ class CoatingPolishingEnv(BaseEnv):
 
     def _before_simulation_step(self):
         m = self.cfg["mount"]
-        phase = 2 * math.pi * m["excite_freq"] * self.sim_time
-        target = self.excite_amp * torch.sin(phase) + m["cabin_mass"] * 9.81 / m["stiffness"]
-        self.mount_joint.set_drive_target(target if self.num_envs > 1 else float(target[0]))
         self.sim_time += 1.0 / self.cfg.sim_freq
+        excited = bool((self.excite_amp != 0).any())
+        if not excited and self._mount_target == "rest":
+            return
+        phase = 2 * math.pi * m["excite_freq"] * (self.sim_time - 1.0 / self.cfg.sim_freq)
+        target = self.excite_amp * torch.sin(phase) + m["cabin_mass"] * 9.81 / m["stiffness"]
+        if self.gpu_sim_enabled:
+            self.mount_joint.set_drive_target(target)
+        else:   # the physx joint directly: the batched wrapper costs ~50 us per call on one env
+            self.mount_joint._objs[0].set_drive_target(float(target[0]))
+        self._mount_target = "excited" if excited else "rest"
 
     def _after_simulation_step(self):
+        self._sim_version += 1
         self.contacts.accumulate()
 
     @property
@@ -347,7 +385,7 @@ class CoatingPolishingEnv(BaseEnv):
         for key, link, sign in (("finger1_vacuum", self.left.finger1_link, 1.0),
                                 ("finger2_vacuum", self.left.finger2_link, -1.0)):
             f = forces[key]
-            opening = sign * quaternion_to_matrix(link.pose.q)[:, :, 1]
+            opening = sign * quat_to_matrix(link.pose.q)[:, :, 1]
             cos = (f * opening).sum(-1) / (torch.linalg.norm(f, dim=-1) * torch.linalg.norm(opening, dim=-1)).clamp(min=1e-9)
             ok.append((torch.linalg.norm(f, dim=-1) >= 0.5) & (cos >= math.cos(math.radians(85))))
         return ok[0] & ok[1]
@@ -380,8 +418,7 @@ class CoatingPolishingEnv(BaseEnv):
         # left support on the pad
         sup = forces["finger1_cabin"] + forces["finger2_cabin"] + forces["hand_cabin"]
         self.support_force = torch.linalg.norm(sup, dim=-1)
-        pad_top = torch.tensor([*panel["pad_center"], panel["pad_top_z"]], device=d).repeat(N, 1)
-        near_pad = torch.linalg.norm(self.to_cabin(self.left.tcp.pose.p) - pad_top, dim=-1) < 0.05
+        near_pad = torch.linalg.norm(self.to_cabin(self.left.tcp.pose.p) - self._pad_top, dim=-1) < 0.05
         holding = near_pad & (self.support_force > 1.0)
         # cabin vibration
         # cabin vibration amplitude (m) from the RMS of step-to-step mount displacement: a sinusoid
@@ -404,14 +441,16 @@ class CoatingPolishingEnv(BaseEnv):
             polishing = touching & spinning & in_region
             polishing_any |= polishing
             activity[:, st.index] = polishing
-            w = region.patch_weights(uv, tool["head_radius"]) * polishing.unsqueeze(1).float()
-            ra_eq = self.law.ra_eq(self.force_meas, rpm, self.feed_meas.clamp(min=1e-4), C * st["stage_factor"], al, be, ga)
-            region.polish(w, ra_eq.unsqueeze(1), self.force_meas, rpm, dt, self.rates)
+            if polishing.any():
+                w = region.patch_weights(uv, tool["head_radius"]) * polishing.unsqueeze(1).float()
+                ra_eq = self.law.ra_eq(self.force_meas, rpm, self.feed_meas.clamp(min=1e-4), C * st["stage_factor"],
+                                       al, be, ga)
+                region.polish(w, ra_eq.unsqueeze(1), self.force_meas, rpm, dt, self.rates)
             mine = cur == st.index
             engaged = mine & in_region & self.controller.process_mode & (height < 0.02)
             self._accumulate_polish(mine, polishing, engaged, edge, st, a)
         # --- vacuum
-        grasped = self._grasping_vacuum(forces)
+        grasped = self._grasping_vacuum(forces) if bool((forces["finger1_vacuum"] != 0).any()) else self._false
         holder_top = cfg["layout"]["holder_height"]
         lifted = grasped & (self.vacuum.pose.p[:, 2] > holder_top + LIFT_MARGIN)
         vac_on = grasped & (a[:, I_VACUUM] > 0)
@@ -419,15 +458,14 @@ class CoatingPolishingEnv(BaseEnv):
         nuv, nh = cabin_scene.surface_coords(nozzle, panel["radius"])
         vc = cfg["vacuum"]
         over = torch.zeros(N, dtype=torch.bool, device=d)
-        for region in self.regions.values():
-            w = region.patch_weights(nuv, vc["nozzle_radius"])
-            w = w * (vac_on & (nh < vc["nozzle_max_height"]) & (nh > -0.01)).unsqueeze(1).float()
-            over |= w.sum(1) > 0
-            region.vacuum(w, dt, self.rates)
-        grasp_idx = [s.index for s in cfg.stages if s.kind == "grasp"][0]
-        clean_idx = [s.index for s in cfg.stages if s.kind == "clean"][0]
-        activity[:, grasp_idx] = grasped
-        activity[:, clean_idx] = over
+        sucking = vac_on & (nh < vc["nozzle_max_height"]) & (nh > -0.01)
+        if sucking.any():
+            for region in self.regions.values():
+                w = region.patch_weights(nuv, vc["nozzle_radius"]) * sucking.unsqueeze(1).float()
+                over |= w.sum(1) > 0
+                region.vacuum(w, dt, self.rates)
+        activity[:, self._grasp_idx] = grasped
+        activity[:, self._clean_idx] = over
         self.activity = activity
         # --- completion of the current stage
         complete = self._completion(cur, holding, polishing_any, lifted, dt)
@@ -613,6 +651,8 @@ class CoatingPolishingEnv(BaseEnv):
         state = dict(state)
         task = state.pop("task", None)
         super().set_state_dict(state, env_idx)
+        self._sim_version += 1
+        self._mount_target = None
         if task is None:
             return
         task = {k: torch.as_tensor(np.asarray(v) if not isinstance(v, torch.Tensor) else v, device=self.device)

@@ -23,6 +23,7 @@ class ContactMeter:
         self.scene, self.names, self.device = scene, list(pairs), device
         self.num_envs = scene.num_envs
         self._sum = torch.zeros(len(self.names), self.num_envs, 3, device=device)
+        self._cpu_acc = np.zeros((len(self.names), 3))
         self._count = 0
         if scene.gpu_sim_enabled:
             body_pairs = []
@@ -31,13 +32,14 @@ class ContactMeter:
             self._query = scene.px.gpu_create_contact_pair_impulse_query(body_pairs)
         else:
             self._index: dict[tuple, tuple[int, float]] = {}
-            for k, (a, b) in enumerate(pairs.values()):
-                ea, eb = a._bodies[0].entity, b._bodies[0].entity
-                self._index[(ea, eb)] = (k, 1.0)
-                self._index[(eb, ea)] = (k, -1.0)
+            for k, (a, b) in enumerate(pairs.values()):   # keyed by the physx body components
+                ca, cb = a._bodies[0], b._bodies[0]
+                self._index[(ca, cb)] = (k, 1.0)
+                self._index[(cb, ca)] = (k, -1.0)
 
     def clear(self) -> None:
         self._sum.zero_()
+        self._cpu_acc = np.zeros((len(self.names), 3))
         self._count = 0
 
     def accumulate(self) -> None:
@@ -47,19 +49,21 @@ class ContactMeter:
             imp = self._query.cuda_impulses.torch().reshape(len(self.names), self.num_envs, 3)
             self._sum += imp.to(self.device)
         else:
-            acc = np.zeros((len(self.names), 3))
+            acc = self._cpu_acc
+            index = self._index
             for contact in self.scene.px.get_contacts():
-                hit = self._index.get((contact.bodies[0].entity, contact.bodies[1].entity))
-                if hit is None:
-                    continue
-                k, sign = hit
-                for point in contact.points:
-                    acc[k] += sign * np.asarray(point.impulse)
-            self._sum += torch.as_tensor(acc, dtype=torch.float32, device=self.device).unsqueeze(1)
+                hit = index.get(tuple(contact.bodies))
+                if hit is not None:
+                    k, sign = hit
+                    for point in contact.points:
+                        acc[k] += sign * point.impulse
         self._count += 1
 
     def read(self) -> dict[str, torch.Tensor]:
         """Mean force (N, 3) in N per pair since the last ``clear()``; zeros before any substep."""
         timestep = self.scene.px.timestep
-        mean = self._sum / (max(self._count, 1) * timestep)
+        total = self._sum
+        if not self.scene.gpu_sim_enabled:
+            total = torch.as_tensor(self._cpu_acc, dtype=torch.float32, device=self.device).unsqueeze(1)
+        mean = total / (max(self._count, 1) * timestep)
         return {name: mean[k] for k, name in enumerate(self.names)}

@@ -20,7 +20,8 @@ from __future__ import annotations
 import math
 
 import torch
-from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix, matrix_to_axis_angle
+
+from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 ACTION_DIM = 18
 SL_P_LEFT, SL_P_RIGHT = slice(0, 3), slice(3, 6)
@@ -83,12 +84,15 @@ class ProcessController:
         for k in self._STATE:
             setattr(self, k, state[k].to(getattr(self, k).dtype).clone())
 
-    def reset(self, env_idx, pos: torch.Tensor, rot: torch.Tensor) -> None:
-        """Start references at the current TCP poses: pos (n, 2, 3), rot (n, 2, 3, 3)."""
-        self.ref_pos[env_idx], self.ref_rot[env_idx] = pos, rot
+    def reset(self, env_idx) -> None:
+        """New episode for ``env_idx``: spindle stopped, no admittance correction, not in process mode."""
         self.spindle_rpm[env_idx] = 0.0
         self.adm[env_idx] = 0.0
         self.process_mode[env_idx] = False
+
+    def start_references(self, env_idx, pos: torch.Tensor, rot: torch.Tensor) -> None:
+        """Start the pose references at the current TCP poses: pos (n, 2, 3), rot (n, 2, 3, 3)."""
+        self.ref_pos[env_idx], self.ref_rot[env_idx] = pos, rot
 
     def step(self, a: torch.Tensor, measured_force: torch.Tensor):
         """One control step. a (N, 18) clean action; measured_force (N,) N.

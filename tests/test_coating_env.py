@@ -76,3 +76,15 @@ def test_doing_nothing_succeeds_on_no_polishing_stage(env):
     assert not bool(info["stage_success"][0, 0])
     assert int(info["stage"][0]) >= 1
     assert not bool(info["stage_success"][0, 1:3].any())
+
+
+def test_rgb_observations_render_the_scene():
+    from srdp_bench.tasks.robots import render_device_available
+    if not render_device_available():
+        pytest.skip("no Vulkan device (scripts/install-vulkan.sh could not install Mesa lavapipe here)")
+    e = gym.make("CoatingPolishing-v1", obs_mode="rgb", sim_backend="physx_cpu", render_backend="cpu")
+    obs, _ = e.reset(seed=0)
+    rgb = obs["sensor_data"]["base_camera"]["rgb"]
+    assert rgb.shape == (1, 128, 128, 3) and rgb.dtype == torch.uint8
+    assert rgb.float().std() > 5.0, "the image shows more than a flat colour"
+    e.close()
