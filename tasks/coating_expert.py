@@ -19,12 +19,11 @@ import numpy as np
 import torch
 
 from . import cabin_scene
+from .coating_polishing import LEFT_DOWN
 from .rotations import matrix_to_axis_angle, quat_to_matrix
 from .process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, I_VACUUM, SL_P_LEFT,
                                  SL_P_RIGHT, SL_R_LEFT, SL_R_RIGHT)
 
-# Left hand pointing down with fingers closing along world x (matches the vacuum handle).
-LEFT_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
 PAD_HOVER = 0.03           # m above the pad where the fast approach ends
 SUPPORT_SEEK_SPEED = 0.03  # m/s descent toward the pad until it is touched
 SUPPORT_GAIN = 1.0e-3      # m / (N s), support force loop gain
@@ -301,7 +300,7 @@ class CoatingExpert:
 
     def _grasp(self, i: int, a: torch.Tensor) -> None:
         env, plan = self.env, self.plans[i]
-        a[SL_P_RIGHT] = torch.tensor(env.cfg["layout"]["right_base"]) + torch.tensor([0.45, 0.0, 0.33])
+        a[SL_P_RIGHT] = env._retract_point()[0]
         left_tcp = env.left.tcp.pose.p[i].cpu()
         vac = env.vacuum.pose.p[i].cpu()
         vc = env.cfg["vacuum"]
@@ -342,7 +341,7 @@ class CoatingExpert:
 
     def _clean(self, i: int, a: torch.Tensor) -> None:
         env, plan = self.env, self.plans[i]
-        a[SL_P_RIGHT] = torch.tensor(env.cfg["layout"]["right_base"]) + torch.tensor([0.45, 0.0, 0.33])
+        a[SL_P_RIGHT] = env._retract_point()[0]
         a[I_GRIP] = 1.0
         regions = list(env.regions.values())
         left_tcp = env.left.tcp.pose.p[i].cpu()

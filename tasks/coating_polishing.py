@@ -70,6 +70,22 @@ RAW_NAMES = ("coverage", "ra_logerr_max", "ra_logerr_min", "depth_max", "edge_cu
 SPINDLE_ON_RPM = 500.0     # rpm above which the spindle counts as running
 TOUCH_FORCE = 0.5          # N: measured force that counts as contact
 LIFT_MARGIN = 0.02         # m: vacuum lifted this far above the holder top counts as grasp-held
+ENTRY_HOVER = 0.04         # m: spindle TCP above the surface at a polishing stage's entry
+ENTRY_ABOVE_HANDLE = 0.08  # m: open gripper above the vacuum handle at the grasping stage's entry
+ENTRY_CLEAN_HEIGHT = 0.08  # m: vacuum bottom above the first region at the cleaning stage's entry
+HANDLE_GRIP_OFFSET = 0.005 # m: TCP above the handle centre when holding it
+ENTRY_IK_PASSES = 4
+GRIPPER_OPEN = 0.04        # m per finger
+# Gripper pointing down, fingers closing along world x (the vacuum handle's thin side).
+LEFT_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
+
+
+def _frame_with_z(z: torch.Tensor) -> torch.Tensor:
+    """(1, 3, 3) rotation whose z axis is ``z`` (1, 3) and whose x axis is as close to world x as possible."""
+    z = z / torch.linalg.norm(z, dim=-1, keepdim=True)
+    x = torch.tensor([[1.0, 0.0, 0.0]]) - z * z[:, :1]
+    x = x / torch.linalg.norm(x, dim=-1, keepdim=True)
+    return torch.stack([x, torch.linalg.cross(z, x), z], dim=-1)
 
 
 @register_env(f"CoatingPolishing-v1", max_episode_steps=_CFG.max_episode_steps)
@@ -577,18 +593,90 @@ class CoatingPolishingEnv(BaseEnv):
 
     # ------------------------------------------------------------------ harness hooks
     def prompt_stage(self, env_idx: torch.Tensor | None = None) -> None:
-        """Record that the harness advanced ``env_idx`` (default all) into their current stage.
+        """Advance ``env_idx`` (default all) to the entry state of their current stage.
 
-        The paper prompts methods that cannot transition; here the workflow already moved on when
-        the previous stage ended, so the prompt restarts the current stage's clock and marks it as
-        reached by prompting. For the cleaning stage it also puts the vacuum in the left hand when
-        it is not held, and deposits nominal dust where polishing produced none.
+        The paper prompts methods that cannot transition. Here the workflow already moved on when
+        the previous stage ended, so the prompt marks the stage as reached by prompting, restarts
+        its clock and accumulators, and moves the scene into the stage's entry configuration
+        (CPU backend, one env):
+        * polishing: spindle TCP 4 cm above the region's path start, tool axis into the surface,
+          spindle at the stage's preset speed (the left arm stays where it is);
+        * vacuum grasping: spindle arm retracted, open gripper 8 cm above the vacuum handle;
+        * vacuum cleaning: the vacuum held in the closed gripper 8 cm above the first region, and
+          nominal dust (1 unit per cell) on the regions if polishing produced none.
+        Stabilisation needs no entry state (it is the reset state).
         """
         mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         mask[slice(None) if env_idx is None else env_idx] = True
         self.tracker.prompt(mask)
         self.acc[mask] = 0
         self.timers[mask] = 0
+        if not mask.any() or self.tracker.workflow_done[mask].all():
+            return
+        if self.gpu_sim_enabled:
+            raise NotImplementedError("prompt_stage entry states are built on the CPU backend only")
+        st = self.cfg.stages[int(self.tracker.stage[0])]
+        if st.kind == "polish":
+            region = self.regions[st["region"]]
+            mid = 0.5 * (st["band"][0] + st["band"][1])
+            p_c, n_c = cabin_scene.surface_point(region.geometry.offset_point(torch.zeros(1), mid), self.cfg["panel"]["radius"],
+                                                 ENTRY_HOVER)
+            n_w = self.to_world(n_c, vec=True)
+            self._teleport_tcp(1, self.to_world(p_c), _frame_with_z(-n_w))
+            self.controller.spindle_rpm[:] = st["spindle_rpm"]
+        elif st.kind == "grasp":
+            self._teleport_tcp(1, self._retract_point(), _frame_with_z(torch.tensor([[0.0, 0.0, -1.0]])))
+            self._teleport_tcp(0, self._handle_point() + torch.tensor([[0.0, 0.0, ENTRY_ABOVE_HANDLE]]), LEFT_DOWN.unsqueeze(0),
+                               finger=GRIPPER_OPEN)
+        elif st.kind == "clean":
+            self._teleport_tcp(1, self._retract_point(), _frame_with_z(torch.tensor([[0.0, 0.0, -1.0]])))
+            first = next(iter(self.regions.values()))
+            p_c, _ = cabin_scene.surface_point(first.geometry.offset_point(torch.zeros(1), 0.015), self.cfg["panel"]["radius"],
+                                               ENTRY_CLEAN_HEIGHT)
+            vac_p = self.to_world(p_c)
+            grip = vac_p + torch.tensor([[0.0, 0.0, self._handle_height() + HANDLE_GRIP_OFFSET]])
+            self._teleport_tcp(0, grip, LEFT_DOWN.unsqueeze(0), finger=0.5 * self.cfg["vacuum"]["handle_size"][0])
+            self.vacuum.set_pose(Pose.create_from_pq(vac_p, torch.tensor([[1.0, 0.0, 0.0, 0.0]])))
+            self.vacuum.set_linear_velocity(torch.zeros(1, 3))
+            self.vacuum.set_angular_velocity(torch.zeros(1, 3))
+            if float(self.dust_made()[0]) == 0.0:
+                for region in self.regions.values():
+                    region.dust[:] = 1.0
+                    region.dust_made[:] = 1.0
+        self._sim_version += 1
+        self.ref_ready[:] = False
+        self._init_refs()
+
+    def _handle_height(self) -> float:
+        vc = self.cfg["vacuum"]
+        return vc["body_size"][2] + 0.5 * vc["handle_size"][2]
+
+    def _handle_point(self) -> torch.Tensor:
+        """(1, 3) world centre of the vacuum handle."""
+        return self.vacuum.pose.p + torch.tensor([[0.0, 0.0, self._handle_height()]])
+
+    def _retract_point(self) -> torch.Tensor:
+        """(1, 3) world point where the spindle arm waits out of the way (above its own base)."""
+        return torch.tensor([self.cfg["layout"]["right_base"]]) + torch.tensor([[0.45, 0.0, 0.33]])
+
+    def _teleport_tcp(self, arm: int, p_world: torch.Tensor, R_world: torch.Tensor, finger: float | None = None) -> None:
+        """Put arm ``arm``'s TCP at p_world (1, 3) with rotation R_world (1, 3, 3) by IK, at rest.
+
+        ``finger``: gripper finger joint position (m per finger) for the gripper arm; drive targets
+        are set to the new configuration so the arm holds it until the next action.
+        """
+        agent, ik = self.agent.agents[arm], self.arm_ik[arm]
+        robot = agent.robot
+        base = robot.pose.p
+        target = Pose.create_from_pq(p_world - base, matrix_to_quat(R_world))
+        for _ in range(ENTRY_IK_PASSES):   # each IK pass starts from the last; far targets need a few
+            q = robot.get_qpos().clone()
+            q[:, ik.arm_idx] = ik.solve(target)
+            if finger is not None:
+                q[:, -2:] = finger
+            robot.set_qpos(q)
+        robot.set_qvel(torch.zeros_like(q))
+        robot.set_joint_drive_targets(q, joints=robot.active_joints)
 
     # ------------------------------------------------------------------ obs / info / reward
     def _get_obs_extra(self, info: dict):

@@ -88,3 +88,37 @@ def test_rgb_observations_render_the_scene():
     assert rgb.shape == (1, 128, 128, 3) and rgb.dtype == torch.uint8
     assert rgb.float().std() > 5.0, "the image shows more than a flat colour"
     e.close()
+
+
+def _hold_action(u, grip: float) -> torch.Tensor:
+    from srdp_bench.tasks.rotations import matrix_to_axis_angle
+    a = torch.zeros(1, 18)
+    a[0, 0:3], a[0, 3:6] = u.controller.ref_pos[0, 0], u.controller.ref_pos[0, 1]
+    a[0, 6:12] = matrix_to_axis_angle(u.controller.ref_rot[0]).reshape(-1)
+    a[0, 16] = grip
+    return a
+
+
+@pytest.mark.parametrize("stage", [1, 3, 4])
+def test_prompting_puts_the_env_at_the_stage_entry_state(env, stage):
+    env.reset(seed=4)
+    u = env.unwrapped
+    u.tracker.stage[:] = stage          # as if the workflow had moved on to this stage
+    u.prompt_stage()
+    rpm_at_entry = float(u.controller.spindle_rpm[0])
+    for _ in range(20):
+        obs, _, _, _, info = env.step(_hold_action(u, grip=1.0 if stage == 4 else -1.0))
+    assert bool(info["prompted"][0, stage]) and int(info["stage"][0]) == stage
+    if stage == 1:   # spindle hovering over the square hole's band, running at the preset speed
+        face = u.to_cabin(u.disc_face())
+        uv, height = srdp_bench.tasks.cabin_scene.surface_coords(face, u.cfg["panel"]["radius"])
+        assert 0.02 < float(height[0]) < 0.06
+        assert 0.0 < float(u.regions["square"].geometry.edge_distance(uv)[0]) < 0.03
+        assert rpm_at_entry == pytest.approx(u.cfg.stages[1]["spindle_rpm"])
+    elif stage == 3:  # open gripper above the vacuum handle
+        gap = u.left.tcp.pose.p[0] - u.vacuum.pose.p[0]
+        assert abs(float(gap[0])) < 0.01 and abs(float(gap[1])) < 0.01 and 0.15 < float(gap[2]) < 0.25
+    else:            # the vacuum is held and there is dust to clean
+        assert bool(info["activity"][0, 3]), "vacuum grasped"
+        assert float(u.vacuum.pose.p[0, 2]) > u.cfg["layout"]["holder_height"] + 0.05
+        assert float(info["dust_fraction"][0]) == pytest.approx(1.0)
