@@ -13,7 +13,7 @@ Per-env state machines; ``act`` returns a (N, 18) action tensor.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -78,7 +78,6 @@ class _EnvPlan:
     clean_phase: float = 0.0
     pause_left: float = 0.0
     pauses_used: int = 0
-    log: list = field(default_factory=list)
 
 
 # Deliberate mistakes for tests and failure-signal demos: name -> what the expert does wrong.

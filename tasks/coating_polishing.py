@@ -197,7 +197,7 @@ class CoatingPolishingEnv(BaseEnv):
         self._contacts = None
         self._sim_version = 0                      # bumped whenever the physics state changes
         self._frame_cache = None
-        self._mount_target = None                  # last mount drive target sent (m), to skip repeats
+        self._mount_at_rest = False                # the mount drive target sent last is the rest (bias) target
         self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
         panel = self.cfg["panel"]
         self._pad_top = torch.tensor([[*panel["pad_center"], panel["pad_top_z"]]], device=d)   # cabin frame (1, 3)
@@ -281,7 +281,7 @@ class CoatingPolishingEnv(BaseEnv):
         self.ref_ready[env_idx] = False         # references start from the TCP poses at the first step
         self.controller.reset(env_idx)
         self._sim_version += 1
-        self._mount_target = "rest"
+        self._mount_at_rest = True
 
     # ------------------------------------------------------------------ geometry helpers
     def cabin_pose(self) -> Pose:
@@ -366,7 +366,7 @@ class CoatingPolishingEnv(BaseEnv):
         m = self.cfg["mount"]
         self.sim_time += 1.0 / self.cfg.sim_freq
         excited = bool((self.excite_amp != 0).any())
-        if not excited and self._mount_target == "rest":
+        if not excited and self._mount_at_rest:
             return
         phase = 2 * math.pi * m["excite_freq"] * (self.sim_time - 1.0 / self.cfg.sim_freq)
         target = self.excite_amp * torch.sin(phase) + m["cabin_mass"] * 9.81 / m["stiffness"]
@@ -374,7 +374,7 @@ class CoatingPolishingEnv(BaseEnv):
             self.mount_joint.set_drive_target(target)
         else:   # the physx joint directly: the batched wrapper costs ~50 us per call on one env
             self.mount_joint._objs[0].set_drive_target(float(target[0]))
-        self._mount_target = "excited" if excited else "rest"
+        self._mount_at_rest = not excited
 
     def _after_simulation_step(self):
         self._sim_version += 1
@@ -410,7 +410,6 @@ class CoatingPolishingEnv(BaseEnv):
         cfg, dt = self.cfg, self.cfg.dt
         tool, panel = cfg["tool"], cfg["panel"]
         N, d = self.num_envs, self.device
-        rows = torch.arange(N, device=d)
         # --- measurements
         face_c = self.to_cabin(self.disc_face())
         uv, height = cabin_scene.surface_coords(face_c, panel["radius"])
@@ -740,7 +739,7 @@ class CoatingPolishingEnv(BaseEnv):
         task = state.pop("task", None)
         super().set_state_dict(state, env_idx)
         self._sim_version += 1
-        self._mount_target = None
+        self._mount_at_rest = False
         if task is None:
             return
         task = {k: torch.as_tensor(np.asarray(v) if not isinstance(v, torch.Tensor) else v, device=self.device)

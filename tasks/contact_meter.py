@@ -38,8 +38,10 @@ class ContactMeter:
                 self._index[(cb, ca)] = (k, -1.0)
 
     def clear(self) -> None:
-        self._sum.zero_()
-        self._cpu_acc = np.zeros((len(self.names), 3))
+        if self.scene.gpu_sim_enabled:
+            self._sum.zero_()
+        else:
+            self._cpu_acc = np.zeros((len(self.names), 3))
         self._count = 0
 
     def accumulate(self) -> None:
@@ -62,8 +64,9 @@ class ContactMeter:
     def read(self) -> dict[str, torch.Tensor]:
         """Mean force (N, 3) in N per pair since the last ``clear()``; zeros before any substep."""
         timestep = self.scene.px.timestep
-        total = self._sum
-        if not self.scene.gpu_sim_enabled:
+        if self.scene.gpu_sim_enabled:
+            total = self._sum
+        else:
             total = torch.as_tensor(self._cpu_acc, dtype=torch.float32, device=self.device).unsqueeze(1)
         mean = total / (max(self._count, 1) * timestep)
         return {name: mean[k] for k, name in enumerate(self.names)}

@@ -142,6 +142,15 @@ def _write_robot(stem: str, urdf: str, srdf: str) -> str:
     return str(base.with_suffix(".urdf"))
 
 
+def _store_obj(prefix: str, lines: list[str]) -> str:
+    """Write OBJ ``lines`` to the cache under a content-addressed name; returns the path."""
+    text = "\n".join(lines) + "\n"
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    path = cache_dir() / f"{prefix}-{digest}.obj"
+    _write_atomic(path, text)
+    return str(path)
+
+
 def _prism_obj(radius: float, length: float, n: int = 24) -> str:
     """Store a closed n-gon prism (cylinder along z, centred at the origin) as
     an OBJ file for convex collision (PhysX has no GPU cylinder); returns path."""
@@ -153,11 +162,7 @@ def _prism_obj(radius: float, length: float, n: int = 24) -> str:
     for i in range(n):
         j = (i + 1) % n
         lines.append(f"f {i + 1} {j + 1} {n + j + 1} {n + i + 1}")
-    text = "\n".join(lines) + "\n"
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    path = cache_dir() / f"prism-{digest}.obj"
-    _write_atomic(path, text)
-    return str(path)
+    return _store_obj("prism", lines)
 
 
 def _crowned_disc_obj(radius: float, thickness: float, crown: float, n: int = 24, rings: int = 3) -> str:
@@ -182,11 +187,7 @@ def _crowned_disc_obj(radius: float, thickness: float, crown: float, n: int = 24
     centre = len(verts)
     for i in range(n):
         lines.append(f"f {ring(rings, i)} {ring(rings, i + 1)} {centre}")
-    text = "\n".join(lines) + "\n"
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    path = cache_dir() / f"disc-{digest}.obj"
-    _write_atomic(path, text)
-    return str(path)
+    return _store_obj("disc", lines)
 
 
 # --------------------------------------------------------------------------- #
