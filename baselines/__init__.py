@@ -1,1 +1,8 @@
-"""srdp-bench baselines (the ``srdp_bench.baselines`` package): policies to compare against."""
+"""srdp-bench baselines (the ``srdp_bench.baselines`` package).
+
+Importing this package registers every built-in policy with :mod:`srdp_bench.policies`.
+"""
+
+from . import expert
+
+__all__ = ["expert"]

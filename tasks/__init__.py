@@ -1,9 +1,23 @@
 """srdp-bench tasks (the ``srdp_bench.tasks`` package).
 
 Importing this package registers every srdp-bench environment with gymnasium:
-``CoatingPolishing-v1`` (``coating_polishing``).
+``CoatingPolishing-v1`` (``coating_polishing``). ``TASK_ENV_IDS`` maps the short task names used by
+the CLIs to env ids; ``make_expert`` builds the scripted expert of an env's task.
 """
 
 from . import coating_polishing
+from .coating_expert import CoatingExpert
 
-__all__ = ["coating_polishing"]
+TASK_ENV_IDS = {"coating": "CoatingPolishing-v1"}
+_EXPERTS = {"CoatingPolishing-v1": CoatingExpert}
+
+
+def make_expert(env, seed: int = 0, faults: tuple[str, ...] = ()):
+    """Scripted expert for the unwrapped task env ``env``; ``faults`` as in the task's expert."""
+    env_id = env.spec.id if env.spec is not None else None
+    if env_id not in _EXPERTS:
+        raise KeyError(f"no scripted expert for env {env_id!r}; known: {', '.join(_EXPERTS)}")
+    return _EXPERTS[env_id](env, seed=seed, faults=faults)
+
+
+__all__ = ["coating_polishing", "TASK_ENV_IDS", "make_expert"]
