@@ -31,7 +31,7 @@ import torch
 import tyro
 from tqdm import tqdm
 
-from srdp_bench.eval import TASK_ENV_IDS
+from srdp_bench.tasks import TASK_ENV_IDS, make_expert
 
 PROCESS_SIGNALS = ("force", "feed", "spindle_rpm", "support_force", "vibration")
 PROCESS_UNITS = ("N", "m/s", "rpm", "N", "m")
@@ -43,7 +43,7 @@ class DemoConfig:
     """Options of ``python -m srdp_bench.demos``."""
 
     task: str = "coating"
-    """task name (valid: coating)"""
+    """task name (valid: coating, inner)"""
     n: int = 10
     """number of demonstrations to save"""
     out: Path = Path("demos")
@@ -71,12 +71,6 @@ def _labels(info: dict) -> tuple[int, np.ndarray, np.ndarray]:
     return stage, activity, process
 
 
-def _expert_for(task: str, env, seed: int):
-    from srdp_bench.tasks.coating_expert import CoatingExpert
-    experts = {"coating": CoatingExpert}
-    return experts[task](env, seed=seed)
-
-
 def record(cfg: DemoConfig) -> Path:
     """Run the expert and write the demonstration files; returns the .h5 path."""
     import srdp_bench.tasks  # noqa: F401  (registers the envs)
@@ -100,7 +94,7 @@ def record(cfg: DemoConfig) -> Path:
                 break
             seed = cfg.seed + k
             obs, info = env.reset(seed=seed)
-            expert = _expert_for(cfg.task, env.unwrapped, seed)
+            expert = make_expert(env.unwrapped, seed)
             stage, act, proc = [], [], []
             s, a, p = _labels(info)
             stage.append(s), act.append(a), proc.append(p)

@@ -1,15 +1,17 @@
 """srdp-bench tasks (the ``srdp_bench.tasks`` package).
 
 Importing this package registers every srdp-bench environment with gymnasium:
-``CoatingPolishing-v1`` (``coating_polishing``). ``TASK_ENV_IDS`` maps the short task names used by
+``CoatingPolishing-v1`` (``coating_polishing``) and ``InnerCavityFinishing-v1``
+(``inner_cavity_finishing``). ``TASK_ENV_IDS`` maps the short task names used by
 the CLIs to env ids; ``make_expert`` builds the scripted expert of an env's task.
 """
 
-from . import coating_polishing
+from . import coating_polishing, inner_cavity_finishing
 from .coating_expert import CoatingExpert
+from .inner_expert import InnerExpert
 
-TASK_ENV_IDS = {"coating": "CoatingPolishing-v1"}
-_EXPERTS = {"CoatingPolishing-v1": CoatingExpert}
+TASK_ENV_IDS = {"coating": "CoatingPolishing-v1", "inner": "InnerCavityFinishing-v1"}
+_EXPERTS = {"CoatingPolishing-v1": CoatingExpert, "InnerCavityFinishing-v1": InnerExpert}
 
 
 def make_expert(env, seed: int = 0, faults: tuple[str, ...] = ()):
@@ -20,4 +22,4 @@ def make_expert(env, seed: int = 0, faults: tuple[str, ...] = ()):
     return _EXPERTS[env_id](env, seed=seed, faults=faults)
 
 
-__all__ = ["coating_polishing", "TASK_ENV_IDS", "make_expert"]
+__all__ = ["coating_polishing", "inner_cavity_finishing", "TASK_ENV_IDS", "make_expert"]

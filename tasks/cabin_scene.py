@@ -106,7 +106,7 @@ def build_cabin(scene, panel: dict, mount: dict, name: str = "cabin"):
                               pose_in_child=sapien.Pose(q=q_x_to_z), friction=0.0, damping=0.0)
     boxes = panel_boxes(panel)
     vol = sum(8 * h[0] * h[1] * h[2] for _, _, h in boxes)
-    density = 0.75 * mount["cabin_mass"] / max(vol, 1e-9)
+    density = 0.75 * mount["mass"] / max(vol, 1e-9)
     for c, q, h in boxes:
         link.add_box_collision(sapien.Pose(c, q), half_size=h, density=density)
         if visuals:
@@ -115,7 +115,7 @@ def build_cabin(scene, panel: dict, mount: dict, name: str = "cabin"):
     sx, sy, sz = panel["pad_size"]
     top = panel["pad_top_z"]
     pad_pose = sapien.Pose([px, py, top - sz / 2])
-    pad_density = 0.25 * mount["cabin_mass"] / (sx * sy * sz * 2)
+    pad_density = 0.25 * mount["mass"] / (sx * sy * sz * 2)
     link.add_box_collision(pad_pose, half_size=[sx / 2, sy / 2, sz / 2], density=pad_density)
     y_edge = panel["y_range"][1]
     br_len = py + sy / 2 - y_edge + 0.01

@@ -12,23 +12,17 @@ Per-env state machines; ``act`` returns a (N, 18) action tensor.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from . import cabin_scene
-from .coating_polishing import LEFT_DOWN
+from .expert_common import PAD_HOVER, PlanBase, ScriptedExpert
+from .polishing_env import LEFT_DOWN
 from .rotations import matrix_to_axis_angle, quat_to_matrix
 from .process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, I_VACUUM, SL_P_LEFT,
                                  SL_P_RIGHT, SL_R_LEFT, SL_R_RIGHT)
-
-PAD_HOVER = 0.03           # m above the pad where the fast approach ends
-SUPPORT_SEEK_SPEED = 0.03  # m/s descent toward the pad until it is touched
-SUPPORT_GAIN = 1.0e-3      # m / (N s), support force loop gain
-SUPPORT_MAX_RATE = 0.01    # m/s, cap on the loop's correction speed
-SUPPORT_FILTER = 0.3       # first-order filter coefficient per step on the measured support force
 
 
 @dataclass
@@ -64,20 +58,14 @@ class OperatorStyle:
 
 
 @dataclass
-class _EnvPlan:
-    style: OperatorStyle
+class _EnvPlan(PlanBase):
     phase: str = "stab_approach"
-    t: float = 0.0
     path_phase: float = 0.0
     travelled: float = 0.0
-    left_z_offset: float = 0.0
-    support_filt: float = 0.0
     t_close: float = 0.0
     grasp_offset: torch.Tensor | None = None
     clean_idx: int = 0
     clean_phase: float = 0.0
-    pause_left: float = 0.0
-    pauses_used: int = 0
 
 
 # Deliberate mistakes for tests and failure-signal demos: name -> what the expert does wrong.
@@ -88,46 +76,27 @@ FAULTS = {
     "edge_cut": "runs the path with the disc centre 3 mm from the hole edge",
     "clean_first": "after stabilisation grasps the vacuum and cleans before any polishing",
 }
-SLOW_FEED_FACTOR = 0.4
 EDGE_CUT_OFFSET = 0.003    # m, disc centre to hole edge under the edge_cut fault
 
 
-class CoatingExpert:
+class CoatingExpert(ScriptedExpert):
     """State-machine expert. ``env`` is the unwrapped CoatingPolishingEnv; ``seed`` drives the style.
 
     ``faults``: names from ``FAULTS`` that make the expert err on purpose (default none).
     """
 
+    FAULTS = FAULTS
+
     def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = ()):
-        unknown = [f for f in faults if f not in FAULTS]
-        if unknown:
-            raise ValueError(f"unknown expert faults {unknown}; valid: {', '.join(FAULTS)}")
-        self.faults = frozenset(faults)
-        self.env = env
-        self.seed = seed
-        self.dt = env.cfg.dt
         self.polish_stages = [s for s in env.cfg.stages if s.kind == "polish"]
         self._curves: dict[tuple[str, float], tuple[torch.Tensor, torch.Tensor]] = {}  # offset curves, sampled
         self._left_down_rotvec = matrix_to_axis_angle(LEFT_DOWN.unsqueeze(0))[0]
-        self.reset(seed)
+        super().__init__(env, seed, faults)
 
-    def reset(self, seed: int | None = None) -> None:
-        if seed is not None:
-            self.seed = seed
-        rng = np.random.default_rng(self.seed)
-        band = tuple(self.polish_stages[0]["force_band"])
-        self.plans = [_EnvPlan(OperatorStyle.draw(rng, band)) for _ in range(self.env.num_envs)]
+    def _new_plan(self, rng: np.random.Generator) -> _EnvPlan:
+        return _EnvPlan(OperatorStyle.draw(rng, tuple(self.polish_stages[0]["force_band"])))
 
     # ------------------------------------------------------------------ helpers
-    def _tool_rotation(self, normal_w: torch.Tensor, i: int = 0) -> torch.Tensor:
-        """Tool frame with z into the surface; the free spin about z keeps the current tool x axis."""
-        z = -normal_w / torch.linalg.norm(normal_w)
-        x0 = self.env.controller.ref_rot[i, 1, :, 0].cpu()
-        x = x0 - z * (x0 @ z)
-        x = x / torch.linalg.norm(x)
-        y = torch.linalg.cross(z, x)
-        return torch.stack([x, y, z], dim=1)
-
     def _region_point(self, i: int, region, phase: float, offset: float, lift: float):
         """World point and outward normal over a region's offset curve (env i)."""
         uv = region.geometry.offset_point(torch.tensor([phase]), offset)
@@ -153,26 +122,11 @@ class CoatingExpert:
         phases, pts = self._curves[key]
         return float(phases[torch.linalg.norm(pts - uv, dim=-1).argmin()])
 
-    def _feed(self, plan: _EnvPlan, st) -> float:
-        law, s = self.env.law, plan.style
-        v = law.feed_for(st["target_ra"], s.force, st["spindle_rpm"], st["stage_factor"]) * (1 + s.feed_error)
-        if "slow_feed" in self.faults:
-            v *= SLOW_FEED_FACTOR
-        v *= 1 + s.drift_amp * math.sin(2 * math.pi * plan.t / s.drift_period)
-        lo, hi = st["feed_band"]
-        return float(min(max(v, lo * 1.05), hi * 0.95))
-
     # ------------------------------------------------------------------ main
-    def act(self, obs=None, info=None) -> torch.Tensor:
-        env = self.env
-        N = env.num_envs
+    def _before_act(self) -> None:
         # targets are placed relative to the mount root, the cabin's rest pose (not its vibrating body)
-        root = env.cabin.pose
+        root = self.env.cabin.pose
         self._root_R, self._root_p = quat_to_matrix(root.q).cpu(), root.p.cpu()
-        a = torch.zeros(N, ACTION_DIM)
-        for i in range(N):
-            a[i] = self._act_one(i)
-        return a.to(env.device)
 
     def _act_one(self, i: int) -> torch.Tensor:
         env, plan, dt = self.env, self.plans[i], self.dt
@@ -218,20 +172,6 @@ class CoatingExpert:
         elif plan.phase.startswith("clean_"):
             self._clean(i, a)
         return a
-
-    def _support_loop(self, plan: _EnvPlan, support: float) -> None:
-        """Move the pad press point: slow descent until touch, then a low-gain loop on the filtered force."""
-        plan.support_filt += SUPPORT_FILTER * (support - plan.support_filt)
-        if plan.support_filt < 0.5 and support < 1.0:
-            step = -SUPPORT_SEEK_SPEED * self.dt
-        else:
-            step = -SUPPORT_GAIN * (plan.style.support_force - plan.support_filt) * self.dt
-            step = min(max(step, -SUPPORT_MAX_RATE * self.dt), SUPPORT_MAX_RATE * self.dt)
-        plan.left_z_offset = min(max(plan.left_z_offset + step, -0.03), PAD_HOVER)
-
-    def _pause(self, plan: _EnvPlan) -> None:
-        plan.pause_left = plan.style.pauses[plan.pauses_used % len(plan.style.pauses)]
-        plan.pauses_used += 1
 
     def _hold(self, i: int, a: torch.Tensor) -> torch.Tensor:
         """During a pause keep the last references (and the pad force if holding)."""

@@ -121,6 +121,99 @@ class HoleBandGeometry:
             return 2 * math.pi * (self.size + offset)
         return 4 * self.size + 2 * math.pi * offset
 
+    def measurement_uv(self, n_points: int, band: tuple[float, float]) -> torch.Tensor:
+        """(P, 2) evenly spaced points on the band's centre line."""
+        phases = torch.arange(n_points, dtype=torch.float32) / n_points + 0.5 / n_points
+        return self.offset_point(phases, 0.5 * (band[0] + band[1]))
+
+
+class SquareTopGeometry:
+    """The flat square top of a boss in its own surface coords (x, y), m; ``size`` = half side.
+
+    ``edge_distance`` is the signed distance *into* the square (positive inside), so a band
+    ``[a, b]`` selects the cells at least ``a`` inside the edge.
+    """
+
+    def __init__(self, center: tuple[float, float], half_side: float):
+        self.center = torch.tensor(center, dtype=torch.float32)
+        self.size = float(half_side)
+
+    def edge_distance(self, uv: torch.Tensor) -> torch.Tensor:
+        q = (uv - self.center.to(uv.device)).abs() - self.size
+        outside = torch.linalg.norm(torch.clamp(q, min=0.0), dim=-1)
+        inside = torch.clamp(q.max(dim=-1).values, max=0.0)
+        return -(outside + inside)
+
+    def measurement_uv(self, n_points: int, band: tuple[float, float]) -> torch.Tensor:
+        """(P, 2) points of a k x k grid over the top (k = ceil(sqrt(P)), first P in raster order)."""
+        k = int(math.ceil(math.sqrt(n_points)))
+        ax = (torch.arange(k, dtype=torch.float32) + 0.5) / k * 2 - 1
+        gx, gy = torch.meshgrid(ax, ax, indexing="ij")
+        pts = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)[:n_points]
+        return self.center + 0.8 * self.size * pts
+
+
+class RimChamferGeometry:
+    """The 45 deg chamfer along the four inner edges of a square cavity opening (section frame, m).
+
+    Each edge's bevel centre line runs at height ``rim_z - leg / 2``, ``leg / 2`` outside the
+    opening. Coordinates are 3-D local points; ``edge_distance`` is the distance from a point to
+    the nearest bevel centre line (within its span), so a band ``[0, b]`` is a strip along it.
+    ``normals`` (4, 3): each bevel's outward (into the cavity, up) unit normal; ``directions``
+    (4, 3): the edge directions, counter-clockwise seen from above.
+    """
+
+    def __init__(self, opening_half: float, leg: float, rim_z: float, span: float,
+                 points_per_edge: tuple[int, ...] = (3, 2, 3, 2), point_spread: float = 0.5):
+        self.points_per_edge, self.point_spread = tuple(points_per_edge), float(point_spread)
+        self.size = float(opening_half)
+        self.leg, self.rim_z, self.span = float(leg), float(rim_z), float(span)
+        c = opening_half + leg / 2
+        z = rim_z - leg / 2
+        s = 1 / math.sqrt(2)
+        # edge k: centre line point, direction, bevel normal (edges at -y, +x, +y, -x)
+        self.centers = torch.tensor([[0.0, -c, z], [c, 0.0, z], [0.0, c, z], [-c, 0.0, z]])
+        self.directions = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, -1.0, 0]])
+        self.normals = torch.tensor([[0.0, s, s], [-s, 0.0, s], [0.0, -s, s], [s, 0.0, s]])
+
+    def _along(self, p: torch.Tensor):
+        """Per-edge offsets of points p (..., 3): along-edge coordinate (..., 4), distance to line (..., 4)."""
+        d = p.unsqueeze(-2) - self.centers.to(p.device)
+        t = (d * self.directions.to(p.device)).sum(-1)
+        tc = t.clamp(-self.span, self.span)
+        nearest = self.centers.to(p.device) + tc.unsqueeze(-1) * self.directions.to(p.device)
+        return t, torch.linalg.norm(p.unsqueeze(-2) - nearest, dim=-1)
+
+    def nearest_edge(self, p: torch.Tensor) -> torch.Tensor:
+        """(...,) index of the bevel nearest to points p (..., 3)."""
+        return self._along(p)[1].argmin(dim=-1)
+
+    def edge_distance(self, p: torch.Tensor) -> torch.Tensor:
+        return self._along(p)[1].min(dim=-1).values
+
+    def measurement_uv(self, n_points: int, band) -> torch.Tensor:
+        """(P, 3) measurement locations: ``points_per_edge[k]`` evenly spaced over the central
+        ``point_spread`` of edge k's span (P must equal their sum)."""
+        if sum(self.points_per_edge) != n_points:
+            raise ValueError(f"points_per_edge {self.points_per_edge} does not sum to n_points={n_points}")
+        pts = []
+        for k, m in enumerate(self.points_per_edge):
+            half = self.point_spread * self.span
+            for t in torch.linspace(-half, half, m) if m > 1 else torch.zeros(1):
+                pts.append(self.centers[k] + t * self.directions[k])
+        return torch.stack(pts)
+
+    def cells(self, spacing: float) -> torch.Tensor:
+        """(M, 3) cell centres along the four centre lines, in loop order."""
+        n = int(round(2 * self.span / spacing)) + 1
+        t = torch.linspace(-self.span, self.span, n)
+        return torch.cat([self.centers[k] + t.unsqueeze(-1) * self.directions[k] for k in range(4)], dim=0)
+
+    def point(self, edge: int, t: float, height: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Point (1, 3) on bevel ``edge`` at along-edge coordinate t (m), lifted ``height`` along its normal, and the normal (1, 3)."""
+        n = self.normals[edge]
+        return (self.centers[edge] + t * self.directions[edge] + height * n).unsqueeze(0), n.unsqueeze(0)
+
 
 class SurfaceRegion:
     """Batched grid of surface cells in the band around one hole edge.
@@ -129,20 +222,25 @@ class SurfaceRegion:
     the measurement cells; state tensors ``ra``, ``depth``, ``dust``, ``dwell`` of shape (N, M).
     """
 
-    def __init__(self, name: str, geometry: HoleBandGeometry, band: tuple[float, float], cell_size: float,
-                 n_points: int, num_envs: int, device: torch.device | str = "cpu"):
+    removal_gain = 1.0   # removal relative to a flat face at equal force and speed
+
+    def __init__(self, name: str, geometry, band: tuple[float, float], cell_size: float,
+                 n_points: int, num_envs: int, device: torch.device | str = "cpu", cells: torch.Tensor | None = None):
+        """Cells: a ``cell_size`` grid around a planar geometry (HoleBandGeometry, SquareTopGeometry),
+        kept where ``band[0] <= edge_distance <= band[1]``; or the given ``cells`` (M, k)."""
         self.name = name
         self.geometry = geometry
         self.band = (float(band[0]), float(band[1]))
         self.device = torch.device(device)
-        reach = geometry.size + band[1] + cell_size
-        n = int(math.ceil(2 * reach / cell_size))
-        ax = (torch.arange(n, dtype=torch.float32) + 0.5) * cell_size - n * cell_size / 2
-        gx, gy = torch.meshgrid(ax, ax, indexing="ij")
-        uv = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1) + geometry.center
-        dist = geometry.edge_distance(uv)
+        if cells is None:
+            reach = geometry.size + band[1] + cell_size
+            n = int(math.ceil(2 * reach / cell_size))
+            ax = (torch.arange(n, dtype=torch.float32) + 0.5) * cell_size - n * cell_size / 2
+            gx, gy = torch.meshgrid(ax, ax, indexing="ij")
+            cells = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1) + geometry.center
+        dist = geometry.edge_distance(cells)
         keep = (dist >= band[0]) & (dist <= band[1])
-        self.uv = uv[keep].to(self.device)
+        self.uv = cells[keep].to(self.device)
         self.edge_dist = dist[keep].to(self.device)
         self.cell_size = cell_size
         self.points = self._measurement_points(n_points)
@@ -157,10 +255,11 @@ class SurfaceRegion:
         self.eq_noise = torch.ones(num_envs, m, device=self.device)
 
     def _measurement_points(self, n_points: int) -> torch.Tensor:
-        """Indices (P,) of the cells nearest to P evenly spaced points on the band centre line."""
-        mid = 0.5 * (self.band[0] + self.band[1])
-        phases = torch.arange(n_points, dtype=torch.float32) / n_points + 0.5 / n_points
-        pts = self.geometry.offset_point(phases, mid).to(self.device)
+        """Indices (P,) of the cells nearest to the geometry's P measurement points."""
+        if not hasattr(self.geometry, "measurement_uv"):   # cells in loop order: evenly spaced along it
+            m = self.uv.shape[0]
+            return ((torch.arange(n_points, dtype=torch.float32) + 0.5) * m / n_points).long().to(self.device)
+        pts = self.geometry.measurement_uv(n_points, self.band).to(self.device)
         d = torch.cdist(pts, self.uv)
         return d.argmin(dim=1)
 
@@ -184,7 +283,7 @@ class SurfaceRegion:
     def polish(self, weights: torch.Tensor, ra_eq: torch.Tensor, F: torch.Tensor, omega: torch.Tensor,
                dt: float, rates: ProcessRates) -> None:
         """Advance cells under the disc. weights (N, M); ra_eq (N, 1) um; F (N,) N; omega (N,) rpm."""
-        dh = rates.preston * torch.clamp(F, min=0.0) * torch.clamp(omega, min=0.0) * dt  # (N,)
+        dh = self.removal_gain * rates.preston * torch.clamp(F, min=0.0) * torch.clamp(omega, min=0.0) * dt  # (N,)
         dh = dh.unsqueeze(1) * weights
         target = ra_eq * self.eq_noise
         self.ra = target + (self.ra - target) * torch.exp(-dh / rates.relax_depth)
@@ -218,6 +317,45 @@ class SurfaceRegion:
     def load_state_tensors(self, state: dict[str, torch.Tensor]) -> None:
         for k, v in state.items():
             setattr(self, k, v.to(self.device).clone())
+
+
+class ChamferRegion(SurfaceRegion):
+    """A chamfer strip whose cells also carry a burr and a chamfer width.
+
+    Removal first takes the burr off, then widens the 45 deg bevel:
+        burr  = max(burr0 - depth, 0)                                  um
+        width = width0 + width_per_um * max(depth - burr0, 0)          mm
+    ``removal_gain`` scales the Preston removal (a narrow bevel concentrates the disc's pressure).
+    """
+
+    def __init__(self, name: str, geometry, band, cell_size: float, n_points: int, num_envs: int, device,
+                 cells: torch.Tensor, removal_gain: float, width_per_um: float):
+        super().__init__(name, geometry, band, cell_size, n_points, num_envs, device, cells=cells)
+        self.removal_gain = float(removal_gain)
+        self.width_per_um = float(width_per_um)
+        m = self.num_cells
+        self.burr0 = torch.zeros(num_envs, m, device=self.device)
+        self.width0 = torch.zeros(num_envs, m, device=self.device)
+
+    def set_initial_edge(self, env_idx, burr0: torch.Tensor, width0: torch.Tensor) -> None:
+        """Initial burr heights (n, M) um and chamfer widths (n, M) mm for envs ``env_idx``."""
+        self.burr0[env_idx] = burr0
+        self.width0[env_idx] = width0
+
+    def burr(self) -> torch.Tensor:
+        """(N, M) residual burr height, um."""
+        return (self.burr0 - self.depth).clamp(min=0.0)
+
+    def width(self) -> torch.Tensor:
+        """(N, M) chamfer width, mm."""
+        return self.width0 + self.width_per_um * (self.depth - self.burr0).clamp(min=0.0)
+
+    def width_points(self) -> torch.Tensor:
+        """(N, P) chamfer width at the measurement locations, mm."""
+        return self.width()[:, self.points]
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return dict(super().state_tensors(), burr0=self.burr0, width0=self.width0)
 
 
 def smooth_field(uv: torch.Tensor, n: int, generator: torch.Generator, wavelength: float = 0.03) -> torch.Tensor:

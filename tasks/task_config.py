@@ -11,13 +11,18 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 STAGE_KINDS = ("stabilise", "polish", "grasp", "clean", "transport", "chamfer")
 FAILURE_CATEGORIES = ("STF", "CSF", "PPF", "OTH")
 
+_PROCESS = ("region", "spindle_rpm", "stage_factor", "target_ra", "log_tolerance", "force_band", "feed_band",
+            "force_rate", "feed_rate", "band", "coverage_required", "min_dwell", "depth_limit",
+            "edge_cut_distance", "force_cv_limit", "contact_loss_limit", "n_points", "leave_time")
 _REQUIRED = {
     "stabilise": ("support_force", "hold_time", "max_vibration"),
-    "polish": ("region", "spindle_rpm", "stage_factor", "target_ra", "log_tolerance", "force_band", "feed_band",
-               "force_rate", "feed_rate", "band", "coverage_required", "min_dwell", "depth_limit",
-               "edge_cut_distance", "force_cv_limit", "contact_loss_limit", "n_points", "leave_time"),
+    "polish": _PROCESS,
+    "chamfer": _PROCESS + ("cell_spacing", "cell_span", "removal_gain", "burr_height", "initial_width",
+                           "width_per_um", "width_band", "width_std_limit", "burr_limit", "points_per_edge",
+                           "point_spread"),
     "grasp": ("hold_time",),
     "clean": ("regions", "residual_dust"),
+    "transport": ("lift_clearance", "rest_force", "hold_time"),
 }
 
 

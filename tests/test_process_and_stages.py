@@ -4,7 +4,8 @@ import math
 
 import torch
 
-from srdp_bench.tasks.coating_polishing import FLAG_NAMES, RAW_NAMES
+from srdp_bench.tasks.coating_polishing import TASK_FLAGS, TASK_RAW
+from srdp_bench.tasks.polishing_env import SHARED_FLAGS, SHARED_RAW
 from srdp_bench.tasks.process_controller import ACTION_DIM, action_bounds, sanitize
 from srdp_bench.tasks.process_sim import HoleBandGeometry, ProcessRates, RoughnessLaw, SurfaceRegion
 from srdp_bench.tasks.stage_tracker import CATEGORY_CODES, StageTracker
@@ -65,7 +66,7 @@ def test_sanitize_clips_and_counts_nonfinite_and_out_of_range():
 
 
 def _tracker():
-    return StageTracker(CFG.stages, CFG.failure_rules, FLAG_NAMES, RAW_NAMES, 1, CFG.dt)
+    return StageTracker(CFG.stages, CFG.failure_rules, SHARED_FLAGS + TASK_FLAGS, SHARED_RAW + TASK_RAW, 1, CFG.dt)
 
 
 def _ok(stage, mask):

@@ -1,0 +1,158 @@
+"""Builders for the inner-cavity task's bodies: the cabin section, the loading stand, the fixture.
+
+Section frame: origin at the centre of the section's bottom face, z up, +y toward the gripper arm.
+The section is a free articulation of three links joined by fixed joints, so that contacts with
+each can be told apart: ``section_body`` (base plate, cavity walls, handle, support pad, fork lug),
+``section_chamfer`` (the four 45 deg bevels along the inner rim) and ``section_boss`` (the
+replaceable assembly boss in the cavity centre). All numbers come from the ``[section]`` and
+``[fixture]`` tables of ``tasks/data/inner.toml``; lengths in m.
+"""
+
+from __future__ import annotations
+
+import math
+
+import sapien
+
+from .robots import render_device_available
+
+BODY_COLOR = [0.70, 0.72, 0.76, 1.0]
+BOSS_COLOR = [0.80, 0.62, 0.30, 1.0]
+CHAMFER_COLOR = [0.55, 0.58, 0.62, 1.0]
+FIXTURE_COLOR = [0.35, 0.37, 0.40, 1.0]
+
+
+def _box(link, centre, half, color, density: float, q=(1.0, 0.0, 0.0, 0.0), visuals: bool = False) -> None:
+    pose = sapien.Pose(list(centre), list(q))
+    link.add_box_collision(pose, half_size=list(half), density=density)
+    if visuals:
+        link.add_box_visual(pose, half_size=list(half), material=sapien.render.RenderMaterial(base_color=color))
+
+
+def section_body_boxes(sec: dict) -> list[tuple[list[float], list[float]]]:
+    """(centre, half size) boxes of the section body: base, walls (notched under the bevels), handle, pad, lug."""
+    H, t, top, o, leg = sec["outer_half"], sec["base_thickness"], sec["wall_top"], sec["opening_half"], sec["bevel_leg"]
+    w = H - o                     # wall thickness
+    boxes = [([0.0, 0.0, t / 2], [H, H, t / 2])]
+    low_h = (top - leg - t) / 2   # full-thickness wall below the bevel
+    up_w = (w - leg) / 2          # wall top strip outside the bevel
+    for sx, sy in ((0, -1), (0, 1)):
+        boxes.append(([0.0, sy * (o + w / 2), t + low_h], [H, w / 2, low_h]))
+        boxes.append(([0.0, sy * (o + leg + up_w), top - leg / 2], [H, up_w, leg / 2]))
+    for sx in (-1, 1):
+        boxes.append(([sx * (o + w / 2), 0.0, t + low_h], [w / 2, o, low_h]))
+        boxes.append(([sx * (o + leg + up_w), 0.0, top - leg / 2], [up_w, o, leg / 2]))
+    boxes.append((list(sec["handle_center"]), list(sec["handle_half"])))
+    px, py = sec["pad_center"]
+    hx, hy = sec["pad_half"]
+    boxes.append(([px, py, sec["pad_top"] / 2 + 0.01], [hx, hy, sec["pad_top"] / 2 - 0.01]))
+    (y0, y1), (z0, z1) = sec["lug_y"], sec["lug_z"]
+    sw, tw, end = sec["lug_slot_half"], sec["lug_tine_half"], sec["lug_slot_end"]
+    for sx in (-1, 1):   # two tines beside the slot
+        boxes.append(([sx * (sw + tw / 2), 0.5 * (y0 + y1), 0.5 * (z0 + z1)], [tw / 2, 0.5 * (y1 - y0), 0.5 * (z1 - z0)]))
+    boxes.append(([0.0, 0.5 * (end + y1), 0.5 * (z0 + z1)], [sw, 0.5 * (y1 - end), 0.5 * (z1 - z0)]))   # slot end
+    return boxes
+
+
+def chamfer_boxes(sec: dict) -> list[tuple[list[float], list[float], list[float]]]:
+    """(centre, quaternion wxyz, half size) of the four bevel boxes; each top face is a 45 deg bevel."""
+    o, leg, top = sec["opening_half"], sec["bevel_leg"], sec["wall_top"]
+    hyp = leg * math.sqrt(2)
+    depth = 0.004                                  # box thickness behind the bevel face
+    c = o + leg / 2                                 # bevel centre line offset from the cavity centre
+    z = top - leg / 2
+    s = 1 / math.sqrt(2)
+    out = []
+    length = o + leg                                # half length, meeting the neighbours at the corners
+    for normal, along_x in (((0.0, s, s), True), ((-s, 0.0, s), False), ((0.0, -s, s), True), ((s, 0.0, s), False)):
+        nx, ny, nz = normal
+        centre = [-(nx / s) * c - nx * depth / 2, -(ny / s) * c - ny * depth / 2, z - nz * depth / 2]
+        # rotate the box's +z onto the bevel normal: about x for edges along x, about y otherwise
+        if along_x:
+            ang = math.atan2(-ny, nz)
+            q = [math.cos(ang / 2), math.sin(ang / 2), 0.0, 0.0]
+            half = [length, hyp / 2, depth / 2]
+        else:
+            ang = math.atan2(nx, nz)
+            q = [math.cos(ang / 2), 0.0, math.sin(ang / 2), 0.0]
+            half = [hyp / 2, length, depth / 2]
+        out.append((centre, q, half))
+    return out
+
+
+def build_section(scene, sec: dict, name: str = "section"):
+    """The cabin section as a free articulation (body root + fixed chamfer and boss links)."""
+    visuals = render_device_available()
+    builder = scene.create_articulation_builder()
+    builder.set_name(name)
+    builder.initial_pose = sapien.Pose([0.0, 0.0, 0.5])
+    body = builder.create_link_builder()
+    body.set_name(f"{name}_body")
+    boxes = section_body_boxes(sec)
+    vol = sum(8 * h[0] * h[1] * h[2] for _, h in boxes)
+    density = 0.85 * sec["mass"] / vol
+    for c, h in boxes:
+        _box(body, c, h, BODY_COLOR, density, visuals=visuals)
+    chamfer = builder.create_link_builder(body)
+    chamfer.set_name(f"{name}_chamfer")
+    chamfer.set_joint_name(f"{name}_chamfer_joint")
+    chamfer.set_joint_properties("fixed", limits=[], pose_in_parent=sapien.Pose(), pose_in_child=sapien.Pose())
+    cboxes = chamfer_boxes(sec)
+    cvol = sum(8 * h[0] * h[1] * h[2] for _, _, h in cboxes)
+    for c, q, h in cboxes:
+        _box(chamfer, c, h, CHAMFER_COLOR, 0.05 * sec["mass"] / cvol, q=q, visuals=visuals)
+    boss = builder.create_link_builder(body)
+    boss.set_name(f"{name}_boss")
+    boss.set_joint_name(f"{name}_boss_joint")
+    boss.set_joint_properties("fixed", limits=[], pose_in_parent=sapien.Pose(), pose_in_child=sapien.Pose())
+    b, t, top = sec["boss_half"], sec["base_thickness"], sec["boss_top"]
+    _box(boss, [0.0, 0.0, 0.5 * (t + top)], [b, b, 0.5 * (top - t)], BOSS_COLOR,
+         0.10 * sec["mass"] / (8 * b * b * 0.5 * (top - t)), visuals=visuals)
+    return builder.build(name=name, fix_root_link=False)
+
+
+def build_stand(scene, position, height: float, half: float, name: str = "loading_stand"):
+    """Static loading stand: a square column whose top is ``height`` above the floor."""
+    b = scene.create_actor_builder()
+    pose = sapien.Pose([0, 0, height / 2])
+    b.add_box_collision(pose, half_size=[half, half, height / 2])
+    if render_device_available():
+        b.add_box_visual(pose, half_size=[half, half, height / 2],
+                         material=sapien.render.RenderMaterial(base_color=FIXTURE_COLOR))
+    b.initial_pose = sapien.Pose([position[0], position[1], 0.0])
+    return b.build_static(name=name)
+
+
+def build_fixture(scene, fix: dict, sec: dict, position, top: float, cradle_mass: float, name: str = "fixture"):
+    """Workstation fixture: static block + cradle plate with corner locators on a prismatic (world z) mount.
+
+    The cradle's top is at ``top`` (world z) at rest; the cradle weighs ``cradle_mass`` kg. The caller
+    sets the mount drive.
+    """
+    visuals = render_device_available()
+    builder = scene.create_articulation_builder()
+    builder.set_name(name)
+    builder.initial_pose = sapien.Pose([position[0], position[1], 0.0])
+    root = builder.create_link_builder()
+    root.set_name(f"{name}_base")
+    bh = fix["base_height"]
+    _box(root, [0, 0, bh / 2], [fix["cradle_half"], fix["cradle_half"], bh / 2], FIXTURE_COLOR, 1000.0, visuals=visuals)
+    cradle = builder.create_link_builder(root)
+    cradle.set_name(f"{name}_cradle")
+    q_x_to_z = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]
+    cradle.set_joint_name(f"{name}_mount_joint")
+    cradle.set_joint_properties("prismatic", limits=[[-0.03, 0.03]], pose_in_parent=sapien.Pose(q=q_x_to_z),
+                                pose_in_child=sapien.Pose(q=q_x_to_z), friction=0.0, damping=0.0)
+    ct, ch = fix["cradle_thickness"], fix["cradle_half"]
+    plate_z = top - ct / 2
+    boxes = [([0, 0, plate_z], [ch, ch, ct / 2])]
+    lh, ls = fix["locator_height"], fix["locator_size"]
+    inner = sec["outer_half"] + fix["locator_clearance"]
+    for sx in (-1, 1):
+        for sy in (-1, 1):   # L-shaped corner locators: one block along x, one along y
+            boxes.append(([sx * (inner - ls / 2 + ls), sy * (inner - ls), top + lh / 2], [ls / 2, ls, lh / 2]))
+            boxes.append(([sx * (inner - ls), sy * (inner - ls / 2 + ls), top + lh / 2], [ls, ls / 2, lh / 2]))
+    vol = sum(8 * h[0] * h[1] * h[2] for _, h in boxes)
+    for c, h in boxes:
+        _box(cradle, c, h, FIXTURE_COLOR, cradle_mass / vol, visuals=visuals)
+    return builder.build(name=name, fix_root_link=True)

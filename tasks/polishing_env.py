@@ -1,0 +1,696 @@
+"""Shared machinery of srdp-bench's dual-arm polishing tasks (``PolishingTaskEnv``, a ManiSkill ``BaseEnv``).
+
+A task subclass supplies its scene (workpiece, regions, extra bodies), its geometry (where the disc
+face is relative to the worked surface) and the stage kinds only it has; this module owns what
+every task shares:
+
+* the action interface (sanitising, the process controller, the env's own IK for both arms);
+* measurements: substep-averaged SAPIEN contact forces (``ContactMeter``), the normal polishing force
+  with sensor noise, the feed from the disc face's displacement, the left arm's support force, and
+  the vibration of the compliant mount that polishing load excites;
+* the true process on every surface region (``process_sim``) and the polishing accumulators;
+* the ``stabilise`` and ``polish``/``chamfer`` stage kinds: completion, quality checks and flags;
+* the stage tracker, info, observations, prompting entry states for process stages, and the task
+  state saved in ``get_state_dict`` for replay.
+
+Frames: "local" = the workpiece link's frame (``self.workpiece_link``), world z up, m.
+Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (bodies, regions,
+``mount``/``mount_joint``/``workpiece_link``), ``_place_objects``, ``_contact_pairs``, ``_locate``,
+``_task_update``, ``_task_completion``, ``_evaluate_task_stage``, ``_prompt_task_stage``,
+``_object_poses``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import sapien
+import torch
+from gymnasium.utils import seeding
+from gymnasium.vector.utils import batch_space
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.utils.structs.pose import Pose
+from mani_skill.utils.structs.types import SceneConfig, SimConfig
+
+from .arm_ik import ArmIK
+from .contact_meter import ContactMeter
+from .process_controller import ACTION_DIM, I_FORCE, I_VACUUM, ProcessController, action_bounds, sanitize
+from .process_sim import ProcessRates, RoughnessLaw, SurfaceRegion, smooth_field
+from .robots import HEAD_STIFFNESS
+from .rotations import matrix_to_quat, quat_to_matrix
+from .stage_tracker import StageTracker
+from .task_config import TaskConfig, load_task_config
+
+SPINDLE_ON_RPM = 500.0     # rpm above which the spindle counts as running
+TOUCH_FORCE = 0.5          # N: measured force that counts as contact
+SUPPORT_NEAR_PAD = 0.05    # m: left TCP this close to the pad top counts as supporting
+ENTRY_HOVER = 0.04         # m: spindle TCP off the surface at a process stage's entry
+ENTRY_IK_PASSES = 4
+GRIPPER_OPEN = 0.04        # m per finger
+PROCESS_KINDS = ("polish", "chamfer")
+# Gripper pointing down, fingers closing along world x.
+LEFT_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
+# Flags and raw signals the shared stage kinds report; tasks append their own.
+SHARED_FLAGS = ("edge_cut", "contact_unstable", "support_unstable", "over_polished", "roughness_out_of_band",
+                "under_covered")
+SHARED_RAW = ("coverage", "ra_logerr_max", "ra_logerr_min", "depth_max", "edge_cut_steps", "force_cv",
+              "contact_loss", "vibration_max", "support_force", "mean_force", "mean_feed")
+# accumulator slots the shared kinds use (a task may use slots from N_SHARED_ACC on)
+ACC_ENGAGED, ACC_F, ACC_F2, ACC_LOST, ACC_CUT, ACC_VIB, ACC_SUP, ACC_SUP_N, ACC_FEED, ACC_POLISH = range(10)
+N_SHARED_ACC = 10
+TIMER_HOLD, TIMER_LEAVE = 0, 1
+
+
+def frame_with_z(z: torch.Tensor) -> torch.Tensor:
+    """(1, 3, 3) rotation whose z axis is ``z`` (1, 3) and whose x axis is as close to world x as possible."""
+    z = z / torch.linalg.norm(z, dim=-1, keepdim=True)
+    x = torch.tensor([[1.0, 0.0, 0.0]]) - z * z[:, :1]
+    x = x / torch.linalg.norm(x, dim=-1, keepdim=True)
+    return torch.stack([x, torch.linalg.cross(z, x), z], dim=-1)
+
+
+class PolishingTaskEnv(BaseEnv):
+    """Base of the polishing tasks; see the module docstring. Subclasses set ``task_file`` and the hooks."""
+
+    SUPPORTED_ROBOTS = [("srdp_panda_gripper", "srdp_panda_spindle")]
+    SUPPORTED_REWARD_MODES = ("sparse", "none")
+    SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "sensor_data", "rgb", "rgbd", "depth")
+    task_file: str = ""
+    TASK_FLAGS: tuple[str, ...] = ()
+    TASK_RAW: tuple[str, ...] = ()
+    N_ACC = N_SHARED_ACC
+    N_TIMERS = 2
+    TASK_STATE: tuple[str, ...] = ()   # extra tensor attributes saved in the task state
+
+    def __init__(self, *args, robot_uids=("srdp_panda_gripper", "srdp_panda_spindle"), task_file: str | None = None,
+                 **kwargs):
+        if not isinstance(robot_uids, tuple) or len(robot_uids) != 2:
+            raise ValueError(f"robot_uids must be a tuple of two robot uids, got {robot_uids!r}")
+        self.cfg: TaskConfig = load_task_config(task_file or self.task_file)
+        self.stage_names = self.cfg.stage_names
+        flags = tuple(dict.fromkeys(SHARED_FLAGS + self.TASK_FLAGS))
+        self.flag_names = ("out_of_order", "not_started", "timeout") + flags
+        self._flags = flags
+        self.raw_names = tuple(dict.fromkeys(SHARED_RAW + self.TASK_RAW))
+        p = self.cfg["process"]
+        self.law = RoughnessLaw(p["C"], p["alpha"], p["beta"], p["gamma"], p["F_ref"], p["omega_ref"], p["v_ref"],
+                                p["ra_unit"])
+        self.rates = ProcessRates(p["preston"], p["relax_depth"], p["dust_per_um"],
+                                  self.cfg.sections.get("vacuum", {}).get("pickup_rate", 0.0))
+        self._np_random_seeded = False
+        # Rebuild the scene on every reset: PhysX keeps contact caches across teleports, so without
+        # this an episode would depend on the one before it (pass 0 for faster, history-dependent resets).
+        kwargs.setdefault("reconfiguration_freq", 1)
+        kwargs.setdefault("control_mode", "pd_joint_pos")
+        if kwargs["control_mode"] != "pd_joint_pos":
+            raise ValueError(f"{type(self).__name__} runs its own process controller; control_mode must be 'pd_joint_pos'")
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+        lo, hi = action_bounds(self.cfg["action"])
+        self._act_lo, self._act_hi = lo.to(self.device), hi.to(self.device)
+        self.single_action_space = gym.spaces.Box(lo.numpy(), hi.numpy(), dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def _default_sim_config(self):
+        phys = self.cfg["physics"]
+        return SimConfig(sim_freq=self.cfg.sim_freq, control_freq=self.cfg.control_freq,
+                         scene_config=SceneConfig(contact_offset=phys["contact_offset"],
+                                                  solver_position_iterations=phys["solver_position_iterations"]))
+
+    def _camera(self, key: str, name: str, size: int, fov: float):
+        from mani_skill.sensors.camera import CameraConfig
+        from mani_skill.utils import sapien_utils
+        cam = self.cfg["cameras"][key]
+        return CameraConfig(name, sapien_utils.look_at(eye=cam["eye"], target=cam["target"]), size, size, fov, 0.01, 100)
+
+    @property
+    def _default_sensor_configs(self):
+        return [self._camera("base", "base_camera", 128, np.pi / 2.5)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        return self._camera("render", "render_camera", 512, 1.0)
+
+    def _load_agent(self, options: dict):
+        lay = self.cfg["layout"]
+        super()._load_agent(options, [sapien.Pose(p=lay["left_base"]), sapien.Pose(p=lay["right_base"])])
+        self.arm_ik = [ArmIK(agent, agent.ee_link_name, agent.arm_joint_names) for agent in self.agent.agents]
+
+    def _add_regions(self, make_region) -> None:
+        """Build ``self.regions`` (name -> SurfaceRegion) for every process stage with ``make_region(stage)``."""
+        self.regions: dict[str, SurfaceRegion] = {}
+        self.region_stage: dict[str, int] = {}
+        for st in self.cfg.stages:
+            if st.kind in PROCESS_KINDS:
+                self.regions[st["region"]] = make_region(st)
+                self.region_stage[st["region"]] = st.index
+        self._alloc_task_state()
+
+    def _alloc_task_state(self):
+        N, S, d = self.num_envs, len(self.cfg.stages), self.device
+        self.tracker = StageTracker(self.cfg.stages, self.cfg.failure_rules, self._flags, self.raw_names, N,
+                                    self.cfg.dt, d)
+        self.controller = ProcessController(self.cfg["tool"], HEAD_STIFFNESS, N, self.cfg.dt, d)
+        z = lambda *shape: torch.zeros(N, *shape, device=d)
+        self.law_params = z(4)                     # per-env true (C, alpha, beta, gamma)
+        self.force_meas = z()                      # N, last measured normal force
+        self.feed_meas = z()                       # m/s, achieved tangential speed over the surface
+        self.support_force = z()                   # N, left gripper on the workpiece
+        self.vib_hist = z(self.cfg["mount"]["vibration_window"])
+        self.vibration = z()                       # m, workpiece vibration amplitude
+        self.excite_amp = z()                      # m, mount base-excitation amplitude
+        self.sim_time = z()                        # s
+        self.counters = z(2)                       # nonfinite, clipped action entries
+        self.acc = z(self.N_ACC)                   # per-stage accumulators (ACC_* slots)
+        self.timers = z(self.N_TIMERS)             # per-stage timers (TIMER_* slots), s
+        self.ref_ready = torch.zeros(N, dtype=torch.bool, device=d)
+        self.face_prev = z(3)                      # m, disc face centre at the last step (local frame)
+        self.activity = torch.zeros(N, S, dtype=torch.bool, device=d)
+        self.last_action = z(ACTION_DIM)
+        self._contacts = None
+        self._sim_version = 0                      # bumped whenever the physics state changes
+        self._frame_cache = None
+        self._mount_at_rest = False                # the mount drive target sent last is the rest (bias) target
+        self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
+        self._stab_idx = next(s.index for s in self.cfg.stages if s.kind == "stabilise")
+        self._false = torch.zeros(N, dtype=torch.bool, device=d)
+
+    # ------------------------------------------------------------------ episodes
+    def reset(self, seed=None, options=None):
+        """As ``BaseEnv.reset``; also seeds ``np_random`` and draws the next seed from it when none is given."""
+        if seed is not None:
+            first = int(seed[0] if np.iterable(seed) else seed)
+            self._np_random, _ = seeding.np_random(first)
+            self._np_random_seeded = True
+        elif self._np_random_seeded:
+            seed = [int(s) for s in self._np_random.integers(0, 2**31 - 1, size=self.num_envs)]
+        out = super().reset(seed=seed, options=options)
+        self._init_refs()   # pose references valid right after reset (poses are fetched by now on GPU too)
+        return out
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        rng = self._batched_episode_rng[env_idx]
+        self._place_objects(env_idx, rng)
+        self._reset_robots(env_idx, rng)
+        self._reset_mount(env_idx)
+        self._reset_process(env_idx, rng)
+
+    def _place_objects(self, env_idx: torch.Tensor, rng) -> None:
+        """Hook: put the task's bodies at their (randomised) episode start poses."""
+        raise NotImplementedError
+
+    def _reset_robots(self, env_idx, rng) -> None:
+        n, lay, d = len(env_idx), self.cfg["layout"], self.device
+        for agent in self.agent.agents:
+            arm = torch.tensor(lay["ready_qpos"], device=d) + torch.as_tensor(
+                rng.uniform(-lay["ready_qpos_noise"], lay["ready_qpos_noise"], size=(7,)), dtype=torch.float32,
+                device=d).reshape(n, 7)
+            rest = torch.as_tensor(agent.keyframes["rest"].qpos, dtype=torch.float32, device=d).repeat(n, 1)
+            rest[:, :7] = arm
+            agent.reset(rest)
+
+    def _reset_mount(self, env_idx) -> None:
+        m, n = self.cfg["mount"], len(env_idx)
+        self.mount_joint.set_drive_properties(m["stiffness"], m["damping"])
+        self.mount_joint.set_drive_target(torch.full((n,), self._mount_bias(), device=self.device)
+                                          if self.num_envs > 1 else self._mount_bias())
+
+    def _mount_bias(self) -> float:
+        """Drive target (m) that compensates gravity on the mount spring."""
+        m = self.cfg["mount"]
+        return m["mass"] * 9.81 / m["stiffness"]
+
+    def _reset_process(self, env_idx, rng) -> None:
+        """True roughness law, fresh surfaces and cleared task buffers for ``env_idx``."""
+        n, d, pr = len(env_idx), self.device, self.cfg["process"]
+        law = torch.as_tensor(np.stack([
+            np.exp(rng.normal(0.0, pr["perturb_logC"], size=())) * pr["C"],
+            rng.normal(pr["alpha"], pr["perturb_exponent"], size=()),
+            rng.normal(pr["beta"], pr["perturb_exponent"], size=()),
+            rng.normal(pr["gamma"], pr["perturb_exponent"], size=())], axis=-1), dtype=torch.float32, device=d)
+        self.law_params[env_idx] = law.reshape(n, 4)
+        ra_mean = np.asarray(rng.uniform(pr["initial_ra"][0], pr["initial_ra"][1], size=())).reshape(n)
+        seeds = np.asarray(rng.randint(0, 2**31 - 1, size=())).reshape(n)
+        for k, (name, region) in enumerate(self.regions.items()):
+            st = self.cfg.stages[self.region_stage[name]]
+            ra0, noise = [], []
+            for i in range(n):
+                g = torch.Generator().manual_seed(int(seeds[i]) + 7919 * k)
+                ra0.append(self._initial_ra(region, st, float(ra_mean[i]), g))
+                noise.append(torch.exp(pr["cell_noise"] * torch.randn(region.num_cells, generator=g)))
+                self._init_region_extra(region, st, env_idx[i], g)
+            region.reset(env_idx, torch.stack(ra0).to(d), torch.stack(noise).to(d))
+        self.tracker.reset(env_idx)
+        for t in (self.force_meas, self.feed_meas, self.support_force, self.vib_hist, self.vibration, self.excite_amp,
+                  self.sim_time, self.counters, self.acc, self.timers, self.activity, self.last_action):
+            t[env_idx] = 0
+        for name in self.TASK_STATE:
+            getattr(self, name)[env_idx] = 0
+        self.ref_ready[env_idx] = False         # references start from the TCP poses at the first step
+        self.controller.reset(env_idx)
+        self._sim_version += 1
+        self._mount_at_rest = True
+
+    def _initial_ra(self, region: SurfaceRegion, st, ra_mean: float, g: torch.Generator) -> torch.Tensor:
+        """Initial Ra (M,) um of one env's region: the episode mean on a smooth random field."""
+        field = smooth_field(region.uv.cpu(), 1, g)[0]
+        return ra_mean * st.params.get("initial_ra_scale", 1.0) * (1 + self.cfg["process"]["initial_ra_field"] * field)
+
+    def _init_region_extra(self, region: SurfaceRegion, st, env: int, g: torch.Generator) -> None:
+        """Hook: draw region state beyond Ra (e.g. burrs) for one env (after its Ra and noise draws)."""
+
+    # ------------------------------------------------------------------ geometry helpers
+    def workpiece_frame(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Workpiece rotation (N, 3, 3) and origin (N, 3) in world, cached until the physics state changes."""
+        if self._frame_cache is None or self._frame_cache[0] != self._sim_version:
+            pose = self.workpiece_link.pose
+            self._frame_cache = (self._sim_version, quat_to_matrix(pose.q), pose.p)
+        return self._frame_cache[1], self._frame_cache[2]
+
+    def to_local(self, p_world: torch.Tensor) -> torch.Tensor:
+        """World points (N, 3) -> workpiece frame (N, 3)."""
+        R, p = self.workpiece_frame()
+        return ((p_world - p).unsqueeze(1) @ R).squeeze(1)
+
+    def to_world(self, p_local: torch.Tensor, vec: bool = False) -> torch.Tensor:
+        """Workpiece-frame points (N, 3) -> world; ``vec`` rotates only (directions)."""
+        R, p = self.workpiece_frame()
+        out = (R @ p_local.unsqueeze(-1)).squeeze(-1)
+        return out if vec else out + p
+
+    @property
+    def left(self):
+        return self.agent.agents[0]
+
+    @property
+    def right(self):
+        return self.agent.agents[1]
+
+    def disc_face(self) -> torch.Tensor:
+        """World position (N, 3) of the (compressed) disc face centre."""
+        tcp = self.right.tcp_pose
+        axis = quat_to_matrix(tcp.q)[:, :, 2]
+        return tcp.p - axis * self.right.head_compression.unsqueeze(-1)
+
+    # ------------------------------------------------------------------ stepping
+    def _step_action(self, action):
+        if action is None:
+            return super()._step_action(None)
+        a = torch.as_tensor(np.asarray(action) if not isinstance(action, torch.Tensor) else action,
+                            dtype=torch.float32, device=self.device)
+        if a.ndim == 1:
+            a = a.unsqueeze(0)
+        if a.shape[-1] != ACTION_DIM:
+            raise ValueError(f"action must have {ACTION_DIM} entries per env, got shape {tuple(a.shape)}")
+        a, nonfinite, clipped = sanitize(a, self._act_lo, self._act_hi)
+        self.counters[:, 0] += nonfinite
+        self.counters[:, 1] += clipped
+        self._init_refs()
+        pos, rot, grip = self.controller.step(a, self.force_meas)
+        self.last_action = a
+        self.contacts.clear()
+        super()._step_action(self._robot_actions(pos, rot, grip))
+        self._after_control(a)
+        return a
+
+    def _init_refs(self):
+        need = ~self.ref_ready
+        if need.any():
+            pos = torch.stack([self.left.tcp.pose.p, self.right.tcp_pose.p], 1)
+            rot = torch.stack([quat_to_matrix(self.left.tcp.pose.q), quat_to_matrix(self.right.tcp_pose.q)], 1)
+            idx = need.nonzero().squeeze(1)
+            self.controller.start_references(idx, pos[idx], rot[idx])
+            self.face_prev[idx] = self.to_local(self.disc_face())[idx]
+            self.ref_ready[idx] = True
+
+    def _robot_actions(self, pos, rot, grip) -> dict:
+        out = {}
+        quats = matrix_to_quat(rot)   # (N, 2, 4)
+        for i, (key, agent) in enumerate(self.agent.agents_dict.items()):
+            base = agent.robot.pose.p   # arm roots are fixed and unrotated (layout.*_base)
+            target = Pose.create_from_pq(pos[:, i] - base, quats[:, i])
+            cmd = self.arm_ik[i].solve(target)
+            if i == 0:
+                cmd = torch.cat([cmd, grip.unsqueeze(1)], dim=1)
+            out[key] = cmd
+        return out
+
+    def _before_simulation_step(self):
+        m = self.cfg["mount"]
+        self.sim_time += 1.0 / self.cfg.sim_freq
+        excited = bool((self.excite_amp != 0).any())
+        if not excited and self._mount_at_rest:
+            return
+        phase = 2 * math.pi * m["excite_freq"] * (self.sim_time - 1.0 / self.cfg.sim_freq)
+        target = self.excite_amp * torch.sin(phase) + self._mount_bias()
+        if self.gpu_sim_enabled:
+            self.mount_joint.set_drive_target(target)
+        else:   # the physx joint directly: the batched wrapper costs ~50 us per call on one env
+            self.mount_joint._objs[0].set_drive_target(float(target[0]))
+        self._mount_at_rest = not excited
+
+    def _after_simulation_step(self):
+        self._sim_version += 1
+        self.contacts.accumulate()
+
+    @property
+    def contacts(self) -> ContactMeter:
+        """Substep-averaged contact forces of the pairs the task measures (built on first use)."""
+        if self._contacts is None:
+            self._contacts = ContactMeter(self.scene, self._contact_pairs(), self.device)
+        return self._contacts
+
+    def _contact_pairs(self) -> dict[str, tuple]:
+        """Hook: name -> (body, body) pairs to measure: the disc on the worked surfaces named ``head*``
+        (their sum is the polishing contact) and the left arm on the workpiece named ``support_*``."""
+        raise NotImplementedError
+
+    def _locate(self, face_local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Hook: for the disc face (N, 3) local, the height (N,) above the worked surface (m), that
+        surface's outward normal (N, 3) local, and each region's coordinates of the face (for
+        ``SurfaceRegion.edge_distance`` / ``patch_weights``)."""
+        raise NotImplementedError
+
+    def _after_control(self, a: torch.Tensor):
+        cfg, dt = self.cfg, self.cfg.dt
+        tool = cfg["tool"]
+        N, d = self.num_envs, self.device
+        # --- measurements
+        face_l = self.to_local(self.disc_face())
+        height, n_l, coords = self._locate(face_l)
+        n_w = self.to_world(n_l, vec=True)
+        forces = self.contacts.read()
+        f_vec = sum(f for k, f in forces.items() if k.startswith("head"))
+        g = torch.Generator(device="cpu").manual_seed(int(self._episode_seed[0]) * 100003 + int(self.elapsed_steps[0]))
+        noise = torch.randn(N, generator=g).to(d) * tool["force_noise"]
+        f_true = (f_vec * n_w).sum(-1).abs()
+        self.force_meas = torch.where(f_true > 1e-3, (f_true + noise).clamp(min=0.0), torch.zeros_like(f_true))
+        # feed = tangential displacement of the disc face over the step, in the local frame (the
+        # instantaneous link velocity at the step's end under-reads the PD arm's stop-and-go motion)
+        disp = face_l - self.face_prev
+        tang = disp - (disp * n_l).sum(-1, keepdim=True) * n_l
+        self.feed_meas = torch.linalg.norm(tang, dim=-1) / dt
+        self.face_prev = face_l
+        rpm = self.controller.spindle_rpm
+        touching = (height < tool["contact_gap"]) & (self.force_meas > TOUCH_FORCE)
+        spinning = rpm > SPINDLE_ON_RPM
+        # left support on the pad
+        sup = sum(f for k, f in forces.items() if k.startswith("support_"))
+        self.support_force = torch.linalg.norm(sup, dim=-1)
+        near_pad = torch.linalg.norm(self.to_local(self.left.tcp.pose.p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
+        holding = near_pad & (self.support_force > 1.0)
+        # workpiece vibration amplitude (m) from the RMS of step-to-step mount displacement: a sinusoid
+        # A sin(w t) sampled every dt has step differences of RMS sqrt(2) A sin(w dt / 2); slow
+        # quasi-static sag under the pressing forces barely contributes.
+        z = self.mount.get_qpos()[:, 0]
+        self.vib_hist = torch.cat([self.vib_hist[:, 1:], z.unsqueeze(1)], dim=1)
+        rms = self.vib_hist.diff(dim=1).pow(2).mean(1).sqrt()
+        self.vibration = rms / (math.sqrt(2) * self._vib_gain)
+        # --- process on each region
+        activity = torch.zeros(N, len(self.cfg.stages), dtype=torch.bool, device=d)
+        activity[:, self._stab_idx] = holding
+        C, al, be, ga = self.law_params.unbind(1)
+        polishing_any = torch.zeros(N, dtype=torch.bool, device=d)
+        cur = self.tracker.stage
+        for name, region in self.regions.items():
+            st = cfg.stages[self.region_stage[name]]
+            uv = coords[name]
+            edge = region.geometry.edge_distance(uv)
+            in_region = (edge > -tool["head_radius"]) & (edge < st["band"][1] + tool["head_radius"])
+            polishing = touching & spinning & in_region
+            polishing_any |= polishing
+            activity[:, st.index] = polishing
+            if polishing.any():
+                w = region.patch_weights(uv, tool["head_radius"]) * polishing.unsqueeze(1).float()
+                ra_eq = self.law.ra_eq(self.force_meas, rpm, self.feed_meas.clamp(min=1e-4), C * st["stage_factor"],
+                                       al, be, ga)
+                region.polish(w, ra_eq.unsqueeze(1), self.force_meas, rpm, dt, self.rates)
+            mine = cur == st.index
+            engaged = mine & in_region & self.controller.process_mode & (height < 0.02)
+            self._accumulate_polish(mine, polishing, engaged, edge, st, a)
+        self._task_update(a, forces, activity)
+        self.activity = activity
+        # --- completion of the current stage
+        complete = self._completion(cur, holding, dt)
+        self.tracker.step(activity, complete, self._evaluate_stage)
+        ended_now = self.tracker.stage != cur
+        if ended_now.any():
+            self.acc[ended_now] = 0
+            self.timers[ended_now] = 0
+        polish_load = torch.where(polishing_any, self.force_meas * (rpm / self.law.omega_ref), torch.zeros_like(rpm))
+        self.excite_amp = cfg["mount"]["excite_gain"] * polish_load
+
+    def _task_update(self, a: torch.Tensor, forces: dict[str, torch.Tensor], activity: torch.Tensor) -> None:
+        """Hook: measure the task's own stage kinds and set their columns of ``activity`` (N, S) in place."""
+
+    def _accumulate_polish(self, mine, polishing, engaged, edge, st, a):
+        acc = self.acc
+        e = engaged.float()
+        acc[:, ACC_ENGAGED] += e
+        acc[:, ACC_F] += e * self.force_meas
+        acc[:, ACC_F2] += e * self.force_meas**2
+        lost = engaged & (self.force_meas < 0.3 * a[:, I_FORCE])
+        acc[:, ACC_LOST] += lost.float()
+        cut = mine & polishing & (edge < st["edge_cut_distance"])
+        acc[:, ACC_CUT] += cut.float()
+        acc[:, ACC_VIB] = torch.where(mine & engaged, torch.maximum(acc[:, ACC_VIB], self.vibration), acc[:, ACC_VIB])
+        acc[:, ACC_FEED] += (mine & polishing).float() * self.feed_meas
+        acc[:, ACC_POLISH] += (mine & polishing).float()
+
+    def _completion(self, cur, holding, dt) -> torch.Tensor:
+        N = self.num_envs
+        complete = torch.zeros(N, dtype=torch.bool, device=self.device)
+        for st in self.cfg.stages:
+            mine = cur == st.index
+            if not mine.any():
+                continue
+            if st.kind == "stabilise":
+                lo, hi = st["support_force"]
+                inband = holding & (self.support_force >= lo) & (self.support_force <= hi)
+                t = self.timers[:, TIMER_HOLD]
+                self.timers[:, TIMER_HOLD] = torch.where(mine & inband, t + dt, torch.where(mine, 0.0, t))
+                self.acc[:, ACC_SUP] += (mine & holding).float() * self.support_force
+                self.acc[:, ACC_SUP_N] += (mine & holding).float()
+                complete |= mine & (self.timers[:, TIMER_HOLD] >= st["hold_time"])
+            elif st.kind in PROCESS_KINDS:
+                region = self.regions[st["region"]]
+                here = self.activity[:, st.index]
+                t = self.timers[:, TIMER_LEAVE]
+                self.timers[:, TIMER_LEAVE] = torch.where(mine & ~here & self.tracker.started[:, st.index], t + dt,
+                                                          torch.where(mine, 0.0, t))
+                covered = region.coverage(st["min_dwell"]) >= st["coverage_required"]
+                complete |= mine & covered & (self.timers[:, TIMER_LEAVE] >= st["leave_time"])
+            else:
+                complete |= mine & self._task_completion(st, mine, dt)
+        return complete
+
+    def _task_completion(self, st, mine: torch.Tensor, dt: float) -> torch.Tensor:
+        """Hook: (N,) completion of the current stage ``st`` of a task-specific kind (update its timers)."""
+        raise NotImplementedError(f"stage kind {st.kind!r} has no completion rule")
+
+    def _evaluate_stage(self, s: int, mask: torch.Tensor):
+        st = self.cfg.stages[s]
+        flags, raw = {}, {}
+        acc = self.acc
+        if st.kind == "stabilise":
+            success = self.timers[:, TIMER_HOLD] >= st["hold_time"]
+            flags["support_unstable"] = ~success
+            raw["support_force"] = acc[:, ACC_SUP] / acc[:, ACC_SUP_N].clamp(min=1)
+        elif st.kind in PROCESS_KINDS:
+            region = self.regions[st["region"]]
+            cov = region.coverage(st["min_dwell"])
+            logerr = torch.log(region.ra_points() / st["target_ra"])
+            n_eng = acc[:, ACC_ENGAGED].clamp(min=1)
+            mean_f = acc[:, ACC_F] / n_eng
+            var_f = (acc[:, ACC_F2] / n_eng - mean_f**2).clamp(min=0)
+            cv = torch.sqrt(var_f) / mean_f.clamp(min=1e-6)
+            loss = acc[:, ACC_LOST] / n_eng
+            depth = region.depth.max(1).values
+            tol = st["log_tolerance"]
+            vib_limit = self.cfg.stages[self._stab_idx]["max_vibration"]
+            flags["under_covered"] = cov < st["coverage_required"]
+            flags["over_polished"] = (depth > st["depth_limit"]) | (logerr.min(1).values < -tol)
+            flags["roughness_out_of_band"] = logerr.abs().max(1).values > tol
+            flags["edge_cut"] = acc[:, ACC_CUT] >= 2
+            flags["contact_unstable"] = (cv > st["force_cv_limit"]) | (loss > st["contact_loss_limit"])
+            flags["support_unstable"] = acc[:, ACC_VIB] > vib_limit
+            raw.update(coverage=cov, ra_logerr_max=logerr.max(1).values, ra_logerr_min=logerr.min(1).values,
+                       depth_max=depth, edge_cut_steps=acc[:, ACC_CUT], force_cv=cv, contact_loss=loss,
+                       vibration_max=acc[:, ACC_VIB], mean_force=mean_f,
+                       mean_feed=acc[:, ACC_FEED] / acc[:, ACC_POLISH].clamp(min=1))
+            self._evaluate_process_extra(st, region, flags, raw)
+            success = ~torch.stack([flags[k] for k in flags], dim=0).any(dim=0)
+        else:
+            success, flags, raw = self._evaluate_task_stage(st)
+        return success, flags, raw
+
+    def _evaluate_process_extra(self, st, region: SurfaceRegion, flags: dict, raw: dict) -> None:
+        """Hook: add task-specific flags (failing the stage when set) and raw signals of a process stage."""
+
+    def _evaluate_task_stage(self, st) -> tuple[torch.Tensor, dict, dict]:
+        """Hook: (success (N,), flags, raw) at the end of a stage of a task-specific kind."""
+        raise NotImplementedError(f"stage kind {st.kind!r} has no evaluation")
+
+    # ------------------------------------------------------------------ harness hooks
+    def prompt_stage(self, env_idx: torch.Tensor | None = None) -> None:
+        """Advance ``env_idx`` (default all) to the entry state of their current stage.
+
+        The paper prompts methods that cannot transition. Here the workflow already moved on when
+        the previous stage ended, so the prompt marks the stage as reached by prompting, restarts
+        its clock and accumulators, and moves the scene into the stage's entry configuration
+        (CPU backend, one env). Process stages (polish, chamfer): spindle TCP ``ENTRY_HOVER`` off
+        the region's path start, tool axis into the surface, spindle at the stage's preset speed
+        (the left arm stays where it is). Other kinds: see the task's ``_prompt_task_stage``.
+        """
+        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        mask[slice(None) if env_idx is None else env_idx] = True
+        self.tracker.prompt(mask)
+        self.acc[mask] = 0
+        self.timers[mask] = 0
+        if not mask.any() or self.tracker.workflow_done[mask].all():
+            return
+        if self.gpu_sim_enabled:
+            raise NotImplementedError("prompt_stage entry states are built on the CPU backend only")
+        st = self.cfg.stages[int(self.tracker.stage[0])]
+        if st.kind in PROCESS_KINDS:
+            p_l, n_l = self._region_entry(st)
+            n_w = self.to_world(n_l, vec=True)
+            self._teleport_tcp(1, self.to_world(p_l), frame_with_z(-n_w))
+            self.controller.spindle_rpm[:] = st["spindle_rpm"]
+        else:
+            self._prompt_task_stage(st)
+        self._sim_version += 1
+        self.ref_ready[:] = False
+        self._init_refs()
+
+    def _region_entry(self, st) -> tuple[torch.Tensor, torch.Tensor]:
+        """Hook: local point (1, 3) ``ENTRY_HOVER`` off the start of ``st``'s path and the surface normal (1, 3)."""
+        raise NotImplementedError
+
+    def _prompt_task_stage(self, st) -> None:
+        """Hook: build the entry state of a stage of a task-specific kind (or nothing)."""
+
+    def _retract_point(self) -> torch.Tensor:
+        """(1, 3) world point where the spindle arm waits out of the way (above its own base)."""
+        return torch.tensor([self.cfg["layout"]["right_base"]]) + torch.tensor([[0.45, 0.0, 0.33]])
+
+    def _teleport_tcp(self, arm: int, p_world: torch.Tensor, R_world: torch.Tensor, finger: float | None = None) -> None:
+        """Put arm ``arm``'s TCP at p_world (1, 3) with rotation R_world (1, 3, 3) by IK, at rest.
+
+        ``finger``: gripper finger joint position (m per finger) for the gripper arm; drive targets
+        are set to the new configuration so the arm holds it until the next action.
+        """
+        agent, ik = self.agent.agents[arm], self.arm_ik[arm]
+        robot = agent.robot
+        base = robot.pose.p
+        target = Pose.create_from_pq(p_world - base, matrix_to_quat(R_world))
+        for _ in range(ENTRY_IK_PASSES):   # each IK pass starts from the last; far targets need a few
+            q = robot.get_qpos().clone()
+            q[:, ik.arm_idx] = ik.solve(target)
+            if finger is not None:
+                q[:, -2:] = finger
+            robot.set_qpos(q)
+        robot.set_qvel(torch.zeros_like(q))
+        robot.set_joint_drive_targets(q, joints=robot.active_joints)
+
+    # ------------------------------------------------------------------ obs / info / reward
+    def _get_obs_extra(self, info: dict):
+        obs = dict(
+            left_tcp_pose=self.left.tcp.pose.raw_pose,
+            right_tcp_pose=self.right.tcp_pose.raw_pose,
+            force=self.force_meas.unsqueeze(1),
+            tool_mode=torch.stack([self.controller.spindle_rpm / 1000.0,
+                                   self.left.robot.get_qpos()[:, -2:].sum(1),
+                                   (self.last_action[:, I_VACUUM] > 0).float()], dim=1),
+        )
+        if self._obs_mode in ("state", "state_dict"):
+            obs.update(self._object_poses())
+        return obs
+
+    def _object_poses(self) -> dict[str, torch.Tensor]:
+        """Hook: task object poses (N, 7) for state observation modes."""
+        return {}
+
+    def evaluate(self) -> dict:
+        tr = self.tracker
+        done = tr.workflow_done
+        all_ok = tr.success.all(dim=1)
+        info = dict(
+            success=done & all_ok, fail=done & ~all_ok, workflow_done=done,
+            stage=tr.stage.clone(), stage_done=tr.done.clone(), stage_success=tr.success.clone(),
+            stage_category=tr.category.clone(), stage_flags=tr.flags.clone(), stage_signals=tr.raw.clone(),
+            transition_done=tr.trans_done.clone(), transition_success=tr.trans_success.clone(),
+            transition_reason=tr.trans_reason.clone(), prompted=tr.prompted.clone(),
+            activity=self.activity.clone(), force=self.force_meas.clone(), feed=self.feed_meas.clone(),
+            spindle_rpm=self.controller.spindle_rpm.clone(), support_force=self.support_force.clone(),
+            vibration=self.vibration.clone(),
+            action_nonfinite=self.counters[:, 0].clone(), action_clipped=self.counters[:, 1].clone(),
+        )
+        self._task_info(info)
+        for name, region in self.regions.items():
+            st = self.cfg.stages[self.region_stage[name]]
+            info[f"ra_points_{name}"] = region.ra_points().clone()
+            info[f"coverage_{name}"] = region.coverage(st["min_dwell"])
+        return info
+
+    def _task_info(self, info: dict) -> None:
+        """Hook: add the task's own info entries."""
+
+    def compute_sparse_reward(self, obs, action, info):
+        return info["success"].float()
+
+    # ------------------------------------------------------------------ state (for replay)
+    _BUFFERS = ("law_params", "force_meas", "feed_meas", "support_force", "vib_hist", "vibration", "excite_amp",
+                "sim_time", "counters", "acc", "timers", "ref_ready", "face_prev", "activity", "last_action")
+
+    def _task_state(self) -> dict[str, torch.Tensor]:
+        parts = {}
+        for prefix, obj in (("tracker", self.tracker), ("ctrl", self.controller)):
+            for k, v in obj.state_tensors().items():
+                parts[f"{prefix}.{k}"] = v
+        for name, region in self.regions.items():
+            for k, v in region.state_tensors().items():
+                parts[f"{name}.{k}"] = v
+        for k in self._BUFFERS + self.TASK_STATE:
+            parts[k] = getattr(self, k)
+        return {k: v.reshape(self.num_envs, -1).float() for k, v in parts.items()}
+
+    def get_state_dict(self):
+        state = super().get_state_dict()
+        state["task"] = {k: v.clone() for k, v in self._task_state().items()}
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        state = dict(state)
+        task = state.pop("task", None)
+        super().set_state_dict(state, env_idx)
+        self._sim_version += 1
+        self._mount_at_rest = False
+        if task is None:
+            return
+        task = {k: torch.as_tensor(np.asarray(v) if not isinstance(v, torch.Tensor) else v, device=self.device)
+                for k, v in task.items()}
+        if env_idx is not None:
+            raise NotImplementedError("partial task-state restore is not supported; restore all envs")
+        restored: dict[str, dict[str, torch.Tensor]] = {}
+        for k, v in task.items():
+            ref_full = self._lookup(k)
+            v = v.reshape(ref_full.shape).to(ref_full.dtype)
+            owner, _, attr = k.partition(".")
+            if attr:
+                restored.setdefault(owner, {})[attr] = v
+            else:
+                setattr(self, k, v.clone())
+        for owner, tensors in restored.items():
+            self._state_owner(owner).load_state_tensors(tensors)
+
+    def _lookup(self, key: str) -> torch.Tensor:
+        owner, _, attr = key.partition(".")
+        return getattr(self._state_owner(owner), attr) if attr else getattr(self, key)
+
+    def _state_owner(self, owner: str):
+        """The object whose tensors are stored under ``owner.*`` in the task state."""
+        return {"tracker": self.tracker, "ctrl": self.controller}.get(owner) or self.regions[owner]
