@@ -23,7 +23,8 @@ class ExpertPolicy(Policy):
         self.expert.reset(seed)
 
     def on_prompt(self, stage: int) -> None:
-        """The expert plans from the env's true stage; a prompt needs no reset."""
+        """Restart the expert's plan at the prompted stage's first phase."""
+        self.expert.on_prompt(stage)
 
     def act(self, obs) -> torch.Tensor:
         return self.expert.act(obs)

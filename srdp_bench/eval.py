@@ -1,137 +1,347 @@
-"""First evaluation harness: ``python -m srdp_bench.eval --policy expert --task coating``.
+"""``python -m srdp_bench.eval``: evaluate policies under the paper's protocol (thin CLI).
 
-Runs episodes, prints per-stage success and transition success, and writes ``DIR/summary.json``:
-``{"task", "policy", "stages": [...], "success": {stage: {"mean", "n"}},
-"transition": {stage: {"mean", "n"}}}`` plus ``DIR/episodes.jsonl`` (one row per episode).
-The paper's full protocol (groups, prompting, shards, tables, plots) is a separate issue.
+    python -m srdp_bench.eval --policy expert --task coating --quick --out runs/eval_quick
+    python -m srdp_bench.eval --policy dp --task all --workers 2 --out runs/dp
+    python -m srdp_bench.eval --compare dp,hil,acp,srdp --task coating --out runs/compare
+    python -m srdp_bench.eval --ablation --task all --out runs/ablation
+    python -m srdp_bench.eval merge --out runs/dp          # after --shard i/n runs
+
+Outputs per run directory (one task x one policy; ``DIR`` for one task, ``DIR/<task>`` for
+``--task all``, ``DIR/<policy>[/<task>]`` under ``--compare``/``--ablation``): ``episodes.jsonl``,
+``run.json``, ``summary.json``, ``tables.md`` and PNG figures; comparisons add ``DIR/tables.md``,
+``DIR/compare.json`` and comparison PNGs. Exit status 2 for an unknown policy, task or protocol,
+bad flags, a missing or corrupt checkpoint or results file, or a resume that does not match.
+Everything else lives in :mod:`srdp_bench.evaluation`; the user guide is ``docs/evaluation.md``.
 """
 
 from __future__ import annotations
 
+import importlib
 import json
-import os
 import sys
-import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
-import gymnasium as gym
-import torch
 import tyro
-from tqdm import tqdm
 
-TASK_ENV_IDS = {"coating": "CoatingPolishing-v1"}
-POLICIES = ("expert",)
-DEFAULT_SEEDS = (1001, 1002, 1003, 1004)
+ABLATION_POLICIES = ("srdp", "srdp-no-stage", "srdp-no-rough", "srdp-no-feas")
 
 
 @dataclass
 class EvalConfig:
-    """Options of ``python -m srdp_bench.eval``."""
+    """Evaluate one policy (or compare several) on the tasks under a protocol."""
 
-    policy: str = "expert"
-    """policy name (valid: expert)"""
+    policy: str = "srdp"
+    """policy name (registered names: see the error for an unknown one)"""
     task: str = "coating"
-    """task name (valid: coating)"""
-    seeds: str = ""
-    """comma-separated episode seeds; overrides the default seeds"""
+    """task name (coating, inner, ...) or all"""
+    checkpoint: Optional[str] = None
+    """checkpoint PATH for every task, or task=PATH,task=PATH (default: the policy's shipped one)"""
+    protocol: Optional[str] = None
+    """protocol name in the protocol file (default: paper; ablation with --ablation)"""
+    protocol_file: Optional[Path] = None
+    """protocol TOML (default: the shipped srdp_bench/data/protocol.toml)"""
     quick: bool = False
-    """run 2 episodes only"""
+    """1 group x 2 trials (the protocol's first two seeds)"""
+    seeds: Optional[str] = None
+    """episode seeds (a,b,c-d), cut into groups of the protocol's trials; overrides the protocol's seeds"""
     out: Path = Path("runs/eval")
     """output directory"""
+    resume: bool = False
+    """continue the run in --out: run only the planned episodes that have no row yet"""
+    shard: Optional[str] = None
+    """i/n: run only every n-th planned episode starting at i, into a shard file (then: merge)"""
+    workers: int = 1
+    """run N shard processes and merge them"""
+    compare: Optional[str] = None
+    """comma-separated policies: run (or read) each under --out/<policy>/ and write comparison tables/plots"""
+    ablation: bool = False
+    """the ablation study: protocol ablation and, unless --compare is given, srdp and its three ablations"""
+    prompting: bool = True
+    """prompt the next stage after a failed transition (the paper's protocol)"""
+    progress: bool = True
+    """show a progress bar"""
+    plots: bool = True
+    """write PNG figures"""
+    plugin: tuple[str, ...] = ()
+    """modules to import first (each may register policies)"""
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+@dataclass
+class MergeConfig:
+    """Fold shard files into episodes.jsonl and recompute summary, tables and plots."""
+
+    out: Path = Path("runs/eval")
+    """run directory (or a --task all directory holding one per task)"""
+    plots: bool = True
+    """write PNG figures"""
 
 
-def run_episode(env, seed: int) -> dict:
-    """One expert episode; returns the row written to episodes.jsonl."""
-    from srdp_bench.tasks.coating_expert import CoatingExpert
-
-    t0 = time.time()
-    obs, info = env.reset(seed=seed)
-    expert = CoatingExpert(env.unwrapped, seed=seed)
-    steps = 0
-    while True:
-        obs, _, term, trunc, info = env.step(expert.act(obs, info))
-        steps += 1
-        if bool(term.any()) or bool(trunc.any()):
-            break
-    u = env.unwrapped
-    names = u.stage_names
-    cat_names = ("", "STF", "CSF", "PPF", "OTH")
-    row = dict(seed=seed, steps=steps, wall_s=round(time.time() - t0, 3),
-               success={n: bool(info["stage_success"][0, i]) for i, n in enumerate(names)},
-               transition={n: bool(info["transition_success"][0, i]) for i, n in enumerate(names) if i > 0},
-               failure={n: cat_names[int(info["stage_category"][0, i])] for i, n in enumerate(names)},
-               flags={n: [f for f, b in zip(u.flag_names, info["stage_flags"][0, i].tolist()) if b]
-                      for i, n in enumerate(names)},
-               action_nonfinite=int(info["action_nonfinite"][0]), action_clipped=int(info["action_clipped"][0]))
-    for key in ("ra_points_square", "ra_points_circle"):
-        if key in info:
-            row[key] = [round(float(x), 4) for x in info[key][0]]
-    return row
+class UsageError(Exception):
+    """Bad input: printed as ``error: ...``, exit status 2."""
 
 
-def summarize(task: str, policy: str, stages: list[str], rows: list[dict]) -> dict:
-    """Aggregate rows into the summary.json layout (means over episodes)."""
-    def rate(key, stage):
-        vals = [r[key][stage] for r in rows if stage in r[key]]
-        return {"mean": (sum(vals) / len(vals)) if vals else None, "n": len(vals)}
-    return {"task": task, "policy": policy, "stages": stages,
-            "success": {s: rate("success", s) for s in stages},
-            "transition": {s: rate("transition", s) for s in stages[1:]}}
+def _checkpoints(text: str | None, tasks: list[str]) -> dict[str, str | None]:
+    if not text:
+        return dict.fromkeys(tasks)
+    if "=" not in text:
+        return dict.fromkeys(tasks, text)
+    out: dict[str, str | None] = dict.fromkeys(tasks)
+    for part in text.split(","):
+        task, sep, path = part.partition("=")
+        if not sep or task.strip() not in tasks:
+            raise UsageError(f"--checkpoint {text!r}: expected PATH or task=PATH for tasks {', '.join(tasks)}")
+        out[task.strip()] = path.strip()
+    return out
 
 
-def print_table(summary: dict) -> None:
-    print(f"\n{summary['task']} / {summary['policy']}")
-    print(f"{'stage':<28}{'success':>10}{'transition':>12}{'n':>5}")
-    for s in summary["stages"]:
-        succ = summary["success"][s]
-        tr = summary["transition"].get(s)
-        tr_txt = "--" if tr is None else f"{tr['mean']:.2f}"
-        print(f"{s:<28}{succ['mean']:>10.2f}{tr_txt:>12}{succ['n']:>5}")
+def _say(text: str) -> None:
+    print(text, flush=True)
 
 
-def main(cfg: EvalConfig) -> int:
-    if cfg.task not in TASK_ENV_IDS:
-        print(f"unknown task {cfg.task!r}; valid: {', '.join(TASK_ENV_IDS)}", file=sys.stderr)
-        return 2
-    if cfg.policy not in POLICIES:
-        print(f"unknown policy {cfg.policy!r}; valid: {', '.join(POLICIES)}", file=sys.stderr)
-        return 2
-    try:
-        seeds = [int(s) for s in cfg.seeds.split(",") if s.strip()] or list(DEFAULT_SEEDS)
-    except ValueError:
-        print(f"--seeds must be comma-separated integers, got {cfg.seeds!r}", file=sys.stderr)
-        return 2
+def _child_args(cfg: EvalConfig, policy: str, out: Path, protocol: str) -> list[str]:
+    args = ["--policy", policy, "--task", cfg.task, "--protocol", protocol, "--out", str(out), "--resume",
+            "--no-progress", "--workers", "1", "--no-plots"]
+    if cfg.protocol_file:
+        args += ["--protocol-file", str(cfg.protocol_file)]
     if cfg.quick:
-        seeds = seeds[:2]
-    import srdp_bench.tasks  # noqa: F401  (registers the envs)
+        args.append("--quick")
+    if cfg.seeds:
+        args += ["--seeds", cfg.seeds]
+    if cfg.checkpoint:
+        args += ["--checkpoint", cfg.checkpoint]
+    if not cfg.prompting:
+        args.append("--no-prompting")
+    if cfg.plugin:
+        args += ["--plugin", *cfg.plugin]
+    return args
 
-    env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none")
-    stages = list(env.unwrapped.stage_names)
-    rows = []
-    bar = tqdm(seeds, desc=f"{cfg.task}/{cfg.policy}")
-    for seed in bar:
-        rows.append(run_episode(env, seed))
-        ok = sum(all(r["success"].values()) for r in rows)
-        bar.set_postfix(workflow_success=f"{ok}/{len(rows)}")
-    env.close()
-    summary = summarize(cfg.task, cfg.policy, stages, rows)
-    _write_atomic(cfg.out / "episodes.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    _write_atomic(cfg.out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    print_table(summary)
-    print(f"\nwrote {cfg.out / 'summary.json'}")
+
+def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError):
+    """The policy for run ``sp`` in ``env`` (after checking the run's workflow against the env)."""
+    from srdp_bench.evaluation.runner import TaskInfo
+
+    try:
+        TaskInfo.from_env(sp.task, env).workflow_indices(sp.workflow)
+    except ValueError as exc:
+        raise UsageError(f"protocol {sp.protocol.name!r}, task {sp.task!r}: {exc}") from None
+    try:
+        return make_policy(name, env, sp.task, sp.checkpoint)
+    except UnknownPolicyError as exc:
+        raise UsageError(str(exc)) from None
+    except (PolicyLoadError, FileNotFoundError) as exc:
+        raise UsageError(f"cannot load policy {name!r}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - e.g. no scripted expert for this task, a checkpoint given to it
+        raise UsageError(f"cannot build policy {name!r} for task {sp.task!r}: {type(exc).__name__}: {exc}") from None
+
+
+def run_main(cfg: EvalConfig) -> int:
+    from srdp_bench.evaluation import protocol as P
+    from srdp_bench.evaluation import rows as R
+    from srdp_bench.evaluation import session as S
+    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, available_policies, make_policy
+
+    for mod in cfg.plugin:
+        try:
+            importlib.import_module(mod)
+        except Exception as exc:  # noqa: BLE001
+            raise UsageError(f"--plugin {mod!r} failed to import: {type(exc).__name__}: {exc}") from None
+    proto_name = cfg.protocol or ("ablation" if cfg.ablation else "paper")
+    try:
+        proto = P.load_protocol(proto_name, cfg.protocol_file)
+    except P.ProtocolError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        seeds = P.parse_seeds(cfg.seeds) if cfg.seeds else None
+        shard = P.parse_shard(cfg.shard) if cfg.shard else None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if cfg.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    if shard and cfg.workers > 1:
+        raise UsageError("--shard and --workers > 1 exclude each other (the workers are the shards)")
+
+    from srdp_bench.evaluation.runner import make_task_env, task_env_ids
+
+    ids = task_env_ids()
+    if cfg.task == "all":
+        tasks = list(ids)
+    elif cfg.task in ids:
+        tasks = [cfg.task]
+    else:
+        raise UsageError(f"unknown task {cfg.task!r}; valid: {', '.join([*ids, 'all'])}")
+    for t in tasks:
+        if seeds is None and t not in proto.tasks:
+            raise UsageError(f"protocol {proto.name!r} has no task {t!r}; it defines: {', '.join(proto.tasks)} "
+                             f"(or give --seeds)")
+    comparing = bool(cfg.compare) or cfg.ablation
+    if cfg.compare:
+        policies = [p.strip() for p in cfg.compare.split(",") if p.strip()]
+        if not policies or len(set(policies)) != len(policies):
+            raise UsageError(f"--compare {cfg.compare!r}: give distinct comma-separated policy names")
+    elif cfg.ablation:
+        policies = list(ABLATION_POLICIES)
+    else:
+        policies = [cfg.policy]
+    if comparing and cfg.checkpoint:
+        raise UsageError("--checkpoint applies to one policy: run each policy with its checkpoint into "
+                         "--out/<policy> first, then --compare reads those results")
+    if comparing and shard:
+        raise UsageError("--shard runs one policy; use --workers with --compare")
+    ckpts = _checkpoints(cfg.checkpoint, tasks)
+    resume = cfg.resume or comparing
+    root = Path(cfg.out)
+
+    def base_of(p: str) -> Path:
+        return root / p if comparing else root
+
+    specs: dict[str, list[S.RunSpec]] = {}
+    for p in policies:
+        specs[p] = []
+        for t in tasks:
+            eps = proto.episodes(t, quick=cfg.quick, seeds=seeds)
+            d = base_of(p) / t if len(tasks) > 1 else base_of(p)
+            specs[p].append(S.RunSpec(policy=p, task=t, checkpoint=ckpts[t], protocol=proto, episodes=eps,
+                                      run_dir=d, prompting=cfg.prompting,
+                                      seeds_source="override" if seeds else "protocol"))
+    known = None
+    for p in policies:
+        for sp in specs[p]:
+            try:
+                if resume:
+                    S.check_manifest(sp.run_dir, sp.manifest())
+                missing = S.todo(sp, resume=resume, shard=shard)
+            except R.RowsFileError as exc:
+                raise UsageError(str(exc)) from None
+            except S.ResumeMismatch as exc:
+                raise UsageError(str(exc)) from None
+            if missing:
+                known = known if known is not None else available_policies()
+                if p not in known:
+                    raise UsageError(str(UnknownPolicyError(f"unknown policy {p!r}; valid: {', '.join(known)}")))
+
+    for p in policies:
+        todo_total = sum(len(S.todo(sp, resume=resume)) for sp in specs[p])
+        if cfg.workers > 1 and todo_total:
+            for sp in specs[p]:     # fail here, not in every worker, on a bad checkpoint or workflow
+                env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
+                try:
+                    _build_policy(p, env, sp, make_policy, UnknownPolicyError, PolicyLoadError)
+                finally:
+                    env.close()
+            for sp in specs[p]:
+                S.prepare(sp, resume=resume)
+            n = min(cfg.workers, todo_total)
+            rc = S.run_workers(_child_args(cfg, p, base_of(p), proto.name), n, [sp.run_dir for sp in specs[p]],
+                               todo_total, progress=cfg.progress, log_dir=base_of(p) / ".logs")
+            if rc == 2:
+                return 2
+            if rc:
+                raise UsageError(f"a worker failed (logs in {base_of(p) / '.logs'}); rerun with --resume")
+            for sp in specs[p]:
+                R.merge_dir(sp.run_dir)
+            continue
+        built = []      # every env and policy first, so that a bad checkpoint fails before any episode runs
+        try:
+            for sp in specs[p]:
+                missing = S.todo(sp, resume=resume, shard=shard)
+                if not missing:
+                    if resume and not shard:
+                        S.prepare(sp, resume=True)
+                    continue
+                env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
+                built.append((sp, env, None))
+                built[-1] = (sp, env, _build_policy(p, env, sp, make_policy, UnknownPolicyError, PolicyLoadError))
+            for sp, env, policy in built:
+                target = S.prepare(sp, resume=resume, shard=shard)
+                missing = S.todo(sp, resume=True, shard=shard) if resume else S.todo(sp, resume=False, shard=shard)
+                S.run_spec(sp, policy, env, missing, target, progress=cfg.progress)
+        finally:
+            for _, env, _ in built:
+                env.close()
+    if shard:
+        for p in policies:
+            for sp in specs[p]:
+                f = R.shard_file(sp.run_dir, *shard)
+                _say(f"shard {shard[0]}/{shard[1]}: {len(R.read_rows(f))} row(s) in {f}")
+        _say(f"when every shard is done: python -m srdp_bench.eval merge --out {root}")
+        return 0
+
+    summaries: dict[str, dict[str, dict]] = {t: {} for t in tasks}
+    all_rows: dict[str, dict[str, list]] = {t: {} for t in tasks}
+    for p in policies:
+        texts = []
+        for sp in specs[p]:
+            res = S.finalize(sp.run_dir, plots=cfg.plots)
+            if res is None:
+                continue
+            summaries[sp.task][p] = res[0]
+            all_rows[sp.task][p] = R.all_rows(sp.run_dir)
+            texts.append(res[1])
+            if not comparing:
+                _say("\n" + res[1])
+                _say(f"wrote {sp.run_dir / 'summary.json'}, {sp.run_dir / 'tables.md'}")
+        if len(tasks) > 1 and texts:
+            R.write_text_atomic(base_of(p) / "tables.md", "\n".join(texts))
+    if comparing:
+        from srdp_bench.evaluation.plots import write_compare_plots
+        from srdp_bench.evaluation.tables import compare_tables
+
+        text = compare_tables(summaries, policies, ablation=cfg.ablation)
+        R.write_text_atomic(root / "tables.md", text)
+        R.write_text_atomic(root / "compare.json", json.dumps(
+            {"protocol": proto.name, "protocol_version": proto.version, "policies": policies,
+             "tasks": summaries}, indent=2) + "\n")
+        if cfg.plots:
+            write_compare_plots(summaries, all_rows, policies, root, ablation=cfg.ablation)
+        _say("\n" + text)
+        _say(f"wrote {root / 'tables.md'}, {root / 'compare.json'}")
     return 0
 
 
-if __name__ == "__main__":
+def merge_main(cfg: MergeConfig) -> int:
+    from srdp_bench.evaluation import rows as R
+    from srdp_bench.evaluation import session as S
+
+    root = Path(cfg.out)
+    dirs = [root] if S.is_run_dir(root) else sorted(d for d in root.iterdir() if d.is_dir() and S.is_run_dir(d)) \
+        if root.is_dir() else []
+    if not dirs:
+        raise UsageError(f"no results under {root} (expected episodes*.jsonl there or in its task folders)")
+    texts = []
+    for d in dirs:
+        try:
+            rows = R.merge_dir(d)
+            res = S.finalize(d, plots=cfg.plots)
+        except R.RowsFileError as exc:
+            raise UsageError(str(exc)) from None
+        _say(f"{d}: {len(rows)} row(s)")
+        if res:
+            texts.append(res[1])
+            _say("\n" + res[1])
+    if len(dirs) > 1 and texts:
+        R.write_text_atomic(root / "tables.md", "\n".join(texts))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from srdp_bench.evaluation.protocol import ProtocolError
+    from srdp_bench.evaluation.rows import RowsFileError
+    from srdp_bench.evaluation.session import ResumeMismatch
+
     torch.set_num_threads(1)
-    sys.exit(main(tyro.cli(EvalConfig)))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        if argv and argv[0] == "merge":
+            return merge_main(tyro.cli(MergeConfig, args=argv[1:], prog="python -m srdp_bench.eval merge"))
+        return run_main(tyro.cli(EvalConfig, args=argv, prog="python -m srdp_bench.eval"))
+    except (UsageError, ProtocolError, RowsFileError, ResumeMismatch) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

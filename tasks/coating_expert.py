@@ -123,6 +123,19 @@ class CoatingExpert(ScriptedExpert):
         return float(phases[torch.linalg.norm(pts - uv, dim=-1).argmin()])
 
     # ------------------------------------------------------------------ main
+    def _entry_phase(self, i: int, stage: int) -> str:
+        kind = self.env.cfg.stages[stage].kind
+        if kind == "polish":
+            return "sq_approach" if self.env.cfg.stages[stage]["region"] == "square" else "ci_approach"
+        if kind == "grasp":
+            return "grasp_above"
+        if kind == "clean":
+            plan = self.plans[i]
+            plan.clean_idx = 0
+            plan.grasp_offset = self.env.left.tcp.pose.p[i].cpu() - self.env.vacuum.pose.p[i].cpu()
+            return "clean_move"
+        return "stab_approach"
+
     def _before_act(self) -> None:
         # targets are placed relative to the mount root, the cabin's rest pose (not its vibrating body)
         root = self.env.cabin.pose

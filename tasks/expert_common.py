@@ -72,6 +72,18 @@ class ScriptedExpert:
             a[i] = self._act_one(i)
         return a.to(self.env.device)
 
+    def on_prompt(self, stage: int) -> None:
+        """The env was moved into ``stage``'s entry state (prompting or a skipped workflow): restart
+        every env's plan at that stage's first phase."""
+        for i, plan in enumerate(self.plans):
+            plan.phase, plan.pause_left = self._entry_phase(i, stage), 0.0
+            if float(self.env.support_force[i]) < 1.0:   # not pressing the pad: seek it from the hover
+                plan.left_z_offset, plan.support_filt = PAD_HOVER, 0.0
+
+    def _entry_phase(self, i: int, stage: int) -> str:
+        """Hook: the first phase of stage ``stage`` (set any plan fields that phase needs)."""
+        raise NotImplementedError
+
     def _before_act(self) -> None:
         """Hook: refresh per-step scene quantities shared by every env's ``_act_one``."""
 

@@ -2,7 +2,7 @@
 
 Scene (world frame, z up, m): the two Panda arms of the coating task (left ``srdp_panda_gripper``,
 right ``srdp_panda_spindle``). A cabin section (square block with a confined inner cavity, a
-replaceable assembly boss in the cavity centre and a 45 deg chamfer along the inner rim;
+replaceable assembly boss in the cavity centre and a 30 deg chamfer along the inner rim;
 ``tasks/inner_scene.py``) starts on a loading stand. The workstation fixture beside it is a cradle
 with corner locators on a compliant mount (prismatic along world z); polishing load excites the
 mount near its natural frequency unless the left arm presses the section's support pad. Every
@@ -94,7 +94,8 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
                                                                 links["section_boss"])
         self.workpiece_link = self.section_body
         ch = self._chamfer_stage()
-        self.chamfer_geom = RimChamferGeometry(sec["opening_half"], sec["bevel_leg"], sec["wall_top"], ch["cell_span"],
+        self.chamfer_geom = RimChamferGeometry(sec["opening_half"], sec["bevel_run"], sec["bevel_drop"], sec["wall_top"],
+                                               ch["cell_span"],
                                                tuple(ch["points_per_edge"]), ch["point_spread"])
 
         def region(st):

@@ -28,10 +28,14 @@ LUG_SEAT = 0.015           # m: disc centre from the slot's closed end when seat
 LIFT = 0.03                # m the section is lifted during transport
 LOAD_COMP = 0.005          # m: the right target leads the left one (head spring under the lug's load)
 PLACE_SPEED = 0.02         # m/s for the final lowering
-CHAMFER_MARGIN = 0.011     # m: disc path ends this far inside each edge's cell span
+CHAMFER_MARGIN = 0.007     # m: disc path ends this far inside each edge's cell span
+CHAMFER_END_DWELL = 0.4    # s the disc stays at each edge end before lifting (takes the burr off there)
 BEVEL_APPROACH = 0.03      # m off the bevel before descending
 BEVEL_DOWNSLOPE = 0.003   # m: disc centre below the bevel centre line (its back rim clears the rim top)
 TRANSFER_HEIGHT = 0.07     # m above the rim where the spindle turns between chamfer edges
+SPIN_SIGN = -1.0           # tool spin per radian of last-joint angle that brings that joint back toward 0
+SPIN_STEP = 0.5            # rad: at most this much spin correction per command
+SUPPORT_YAW = 0.0          # rad: gripper yaw (about world z, from LEFT_DOWN) while pressing the pad
 RASTER_LINES = (-0.013, 0.0, 0.013)   # m, boss raster line offsets (section y)
 RASTER_HALF = 0.016        # m, disc centre x range on each line
 WALL_HIT_OVERSHOOT = 0.03  # m past the raster line ends under the ``wall_hit`` fault
@@ -121,6 +125,13 @@ class InnerExpert(ScriptedExpert):
 
     def _new_plan(self, rng):
         return _Plan(InnerStyle.draw(rng, tuple(self.boss_st["force_band"]), tuple(self.chamfer_st["force_band"])))
+
+    def _entry_phase(self, i: int, stage: int) -> str:
+        kind = self.env.cfg.stages[stage].kind
+        if kind == "chamfer":
+            self.plans[i].edge_count = 0
+            return "ch_transfer"
+        return {"transport": "t_reach", "stabilise": "stab_approach", "polish": "bo_approach"}[kind]
 
     # ------------------------------------------------------------------ frames
     def _before_act(self) -> None:
@@ -271,7 +282,7 @@ class InnerExpert(ScriptedExpert):
         plan = self.plans[i]
         if plan.phase.startswith(("stab_press", "ch_", "bo_", "wait")) and "no_stabilisation" not in self.faults:
             a[SL_P_LEFT], a[I_GRIP] = self._pad_point(i, plan.left_z_offset), 1.0
-            a[SL_R_LEFT] = self._left_rot(0.0)
+            a[SL_R_LEFT] = self._left_rot(SUPPORT_YAW)
 
     def _stabilise(self, i: int, a: torch.Tensor) -> None:
         env, plan = self.env, self.plans[i]
@@ -284,7 +295,7 @@ class InnerExpert(ScriptedExpert):
                 self._wait(i, a)
             return
         left_tcp = env.left.tcp.pose.p[i].cpu()
-        a[SL_R_LEFT] = self._left_rot(0.0)
+        a[SL_R_LEFT] = self._left_rot(SUPPORT_YAW)
         a[I_GRIP] = 1.0
         if plan.phase == "stab_approach":
             a[SL_P_LEFT] = self._pad_point(i, PAD_HOVER)
@@ -329,6 +340,18 @@ class InnerExpert(ScriptedExpert):
         finally:
             plan.style.force = saved
 
+    def _bevel_rotation(self, i: int, edge: int, n_w: torch.Tensor) -> torch.Tensor:
+        """Axis-angle (3,) of the tool frame on a bevel: z into the surface; the free spin about z
+        turns the wrist's last joint back toward the middle of its range (a spinning disc is
+        symmetric, so an operator keeps the wrist comfortable)."""
+        R = self._tool_rotation(n_w, i)
+        q7 = float(self.env.right.robot.get_qpos()[i, 6])
+        spin = SPIN_SIGN * max(min(q7, SPIN_STEP), -SPIN_STEP)
+        c, s_ = math.cos(spin), math.sin(spin)
+        x, y = R[:, 0], R[:, 1]
+        R = torch.stack([c * x + s_ * y, -s_ * x + c * y, R[:, 2]], dim=1)
+        return matrix_to_axis_angle(R.unsqueeze(0))[0]
+
     def _chamfer(self, i: int, a: torch.Tensor) -> None:
         env, plan, s = self.env, self.plans[i], self.plans[i].style
         st = self.chamfer_st
@@ -344,8 +367,9 @@ class InnerExpert(ScriptedExpert):
             _, n = self._bevel_target(i, edge, -t_end, BEVEL_APPROACH)
             p = self._fix_point(i, [0.0, 0.0, sec["wall_top"] + TRANSFER_HEIGHT])
             a[SL_P_RIGHT] = p
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]   # the spindle keeps running between edges
             if torch.linalg.norm(right - p) < 0.01:
-                a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
+                a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
                 R_now = env.controller.ref_rot[i, 1].cpu()
                 if float((R_now[:, 2] * -n).sum()) > math.cos(0.03):
                     self._go(plan, "ch_approach")
@@ -353,7 +377,7 @@ class InnerExpert(ScriptedExpert):
             plan.edge_t = -t_end * direction
             p, n = self._bevel_target(i, edge, plan.edge_t, BEVEL_APPROACH)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
             a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
             R_now = env.controller.ref_rot[i, 1].cpu()
             aligned = float((R_now[:, 2] * -n).sum()) > math.cos(0.03)
@@ -362,7 +386,7 @@ class InnerExpert(ScriptedExpert):
         elif step == "descend":
             p, n = self._bevel_target(i, edge, plan.edge_t, 0.0)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
             self._process_cmd(a, plan, st, s.chamfer_force)
             if float(env.force_meas[i]) > 0.6 * s.chamfer_force:
                 self._go(plan, "ch_traverse")
@@ -373,15 +397,22 @@ class InnerExpert(ScriptedExpert):
             look = min(plan.edge_t + 0.006, t_end)
             p, n = self._bevel_target(i, edge, look, 0.0)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
             self._process_cmd(a, plan, st, s.chamfer_force)
             a[I_FEED] = v
             if plan.edge_t >= t_end - 0.001:
+                self._go(plan, "ch_dwell")
+        elif step == "dwell":
+            p, n = self._bevel_target(i, edge, t_end, 0.0)
+            a[SL_P_RIGHT] = p
+            a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
+            self._process_cmd(a, plan, st, s.chamfer_force)
+            if plan.t_phase >= CHAMFER_END_DWELL:
                 self._go(plan, "ch_lift")
         elif step == "lift":
             p, n = self._bevel_target(i, edge, plan.edge_t, BEVEL_APPROACH)
             a[SL_P_RIGHT] = p
-            a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
+            a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
             a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
             if torch.linalg.norm(right - p) < 0.006:
                 plan.edge_count += 1

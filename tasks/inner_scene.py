@@ -3,7 +3,7 @@
 Section frame: origin at the centre of the section's bottom face, z up, +y toward the gripper arm.
 The section is a free articulation of three links joined by fixed joints, so that contacts with
 each can be told apart: ``section_body`` (base plate, cavity walls, handle, support pad, fork lug),
-``section_chamfer`` (the four 45 deg bevels along the inner rim) and ``section_boss`` (the
+``section_chamfer`` (the four bevels along the inner rim) and ``section_boss`` (the
 replaceable assembly boss in the cavity centre). All numbers come from the ``[section]`` and
 ``[fixture]`` tables of ``tasks/data/inner.toml``; lengths in m.
 """
@@ -31,21 +31,25 @@ def _box(link, centre, half, color, density: float, q=(1.0, 0.0, 0.0, 0.0), visu
 
 def section_body_boxes(sec: dict) -> list[tuple[list[float], list[float]]]:
     """(centre, half size) boxes of the section body: base, walls (notched under the bevels), handle, pad, lug."""
-    H, t, top, o, leg = sec["outer_half"], sec["base_thickness"], sec["wall_top"], sec["opening_half"], sec["bevel_leg"]
+    H, t, top, o = sec["outer_half"], sec["base_thickness"], sec["wall_top"], sec["opening_half"]
+    run, drop, rec = sec["bevel_run"], sec["bevel_drop"], sec["bevel_recess"]
     w = H - o                     # wall thickness
     boxes = [([0.0, 0.0, t / 2], [H, H, t / 2])]
-    low_h = (top - leg - t) / 2   # full-thickness wall below the bevel
-    up_w = (w - leg) / 2          # wall top strip outside the bevel
-    for sx, sy in ((0, -1), (0, 1)):
+    # The wall boxes stop ``rec`` short of the bevel's two edges, so no box corner lies in the bevel
+    # plane (a disc on the bevel overhanging an edge would touch it): the bevel is a raised lip.
+    low_h = (top - drop - rec - t) / 2    # full-thickness wall below the bevel
+    up_w = (w - run) / 2                  # wall top strip outside the bevel
+    up_c, up_h = top - drop / 2 - rec / 2, (drop - rec) / 2
+    for sy in (-1, 1):
         boxes.append(([0.0, sy * (o + w / 2), t + low_h], [H, w / 2, low_h]))
-        boxes.append(([0.0, sy * (o + leg + up_w), top - leg / 2], [H, up_w, leg / 2]))
+        boxes.append(([0.0, sy * (o + run + up_w), up_c], [H, up_w, up_h]))
     for sx in (-1, 1):
         boxes.append(([sx * (o + w / 2), 0.0, t + low_h], [w / 2, o, low_h]))
-        boxes.append(([sx * (o + leg + up_w), 0.0, top - leg / 2], [up_w, o, leg / 2]))
+        boxes.append(([sx * (o + run + up_w), 0.0, up_c], [up_w, o, up_h]))
     boxes.append((list(sec["handle_center"]), list(sec["handle_half"])))
     px, py = sec["pad_center"]
     hx, hy = sec["pad_half"]
-    boxes.append(([px, py, sec["pad_top"] / 2 + 0.01], [hx, hy, sec["pad_top"] / 2 - 0.01]))
+    boxes.append(([px, py, sec["pad_top"] / 2 + 0.01], [hx, hy, sec["pad_top"] / 2 - 0.01]))   # pad on its bracket
     (y0, y1), (z0, z1) = sec["lug_y"], sec["lug_z"]
     sw, tw, end = sec["lug_slot_half"], sec["lug_tine_half"], sec["lug_slot_end"]
     for sx in (-1, 1):   # two tines beside the slot
@@ -55,27 +59,27 @@ def section_body_boxes(sec: dict) -> list[tuple[list[float], list[float]]]:
 
 
 def chamfer_boxes(sec: dict) -> list[tuple[list[float], list[float], list[float]]]:
-    """(centre, quaternion wxyz, half size) of the four bevel boxes; each top face is a 45 deg bevel."""
-    o, leg, top = sec["opening_half"], sec["bevel_leg"], sec["wall_top"]
-    hyp = leg * math.sqrt(2)
-    depth = 0.004                                  # box thickness behind the bevel face
-    c = o + leg / 2                                 # bevel centre line offset from the cavity centre
-    z = top - leg / 2
-    s = 1 / math.sqrt(2)
+    """(centre, quaternion wxyz, half size) of the four bevel boxes; each top face is a bevel."""
+    o, top, run, drop = sec["opening_half"], sec["wall_top"], sec["bevel_run"], sec["bevel_drop"]
+    width = math.hypot(run, drop)
+    depth = 0.004                                   # box thickness behind the bevel face
+    c = o + run / 2                                 # bevel centre line offset from the cavity centre
+    z = top - drop / 2
+    h, v = run / width, drop / width                # vertical and horizontal components of the normal
     out = []
-    length = o + leg                                # half length, meeting the neighbours at the corners
-    for normal, along_x in (((0.0, s, s), True), ((-s, 0.0, s), False), ((0.0, -s, s), True), ((s, 0.0, s), False)):
-        nx, ny, nz = normal
-        centre = [-(nx / s) * c - nx * depth / 2, -(ny / s) * c - ny * depth / 2, z - nz * depth / 2]
+    length = o + run                                # half length, meeting the neighbours at the corners
+    for (sx, sy), along_x in (((0, -1), True), ((1, 0), False), ((0, 1), True), ((-1, 0), False)):
+        nx, ny, nz = -sx * v, -sy * v, h             # the wall at (sx, sy) faces the cavity centre
+        centre = [sx * c - nx * depth / 2, sy * c - ny * depth / 2, z - nz * depth / 2]
         # rotate the box's +z onto the bevel normal: about x for edges along x, about y otherwise
         if along_x:
             ang = math.atan2(-ny, nz)
             q = [math.cos(ang / 2), math.sin(ang / 2), 0.0, 0.0]
-            half = [length, hyp / 2, depth / 2]
+            half = [length, width / 2, depth / 2]
         else:
             ang = math.atan2(nx, nz)
             q = [math.cos(ang / 2), 0.0, math.sin(ang / 2), 0.0]
-            half = [hyp / 2, length, depth / 2]
+            half = [width / 2, length, depth / 2]
         out.append((centre, q, half))
     return out
 

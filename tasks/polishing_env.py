@@ -566,6 +566,19 @@ class PolishingTaskEnv(BaseEnv):
         self.ref_ready[:] = False
         self._init_refs()
 
+    def skip_to_stage(self, target: int, env_idx: torch.Tensor | None = None) -> None:
+        """Jump ``env_idx`` (default all) over the stages before ``target`` without judging them
+        (``info["skipped"]``) and build ``target``'s entry state as ``prompt_stage`` does; the
+        harness uses this for the paper's simplified ablation workflows. ``target`` may be the
+        number of stages (the rest of the workflow is skipped)."""
+        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        mask[slice(None) if env_idx is None else env_idx] = True
+        self.tracker.skip_to(mask, target)
+        self.acc[mask] = 0
+        self.timers[mask] = 0
+        if int(target) < len(self.cfg.stages):
+            self.prompt_stage(env_idx)
+
     def _region_entry(self, st) -> tuple[torch.Tensor, torch.Tensor]:
         """Hook: local point (1, 3) ``ENTRY_HOVER`` off the start of ``st``'s path and the surface normal (1, 3)."""
         raise NotImplementedError
@@ -623,7 +636,7 @@ class PolishingTaskEnv(BaseEnv):
             stage=tr.stage.clone(), stage_done=tr.done.clone(), stage_success=tr.success.clone(),
             stage_category=tr.category.clone(), stage_flags=tr.flags.clone(), stage_signals=tr.raw.clone(),
             transition_done=tr.trans_done.clone(), transition_success=tr.trans_success.clone(),
-            transition_reason=tr.trans_reason.clone(), prompted=tr.prompted.clone(),
+            transition_reason=tr.trans_reason.clone(), prompted=tr.prompted.clone(), skipped=tr.skipped.clone(),
             activity=self.activity.clone(), force=self.force_meas.clone(), feed=self.feed_meas.clone(),
             spindle_rpm=self.controller.spindle_rpm.clone(), support_force=self.support_force.clone(),
             vibration=self.vibration.clone(),

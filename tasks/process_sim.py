@@ -5,8 +5,9 @@ model in ``srdp_bench`` that is fitted from calibration runs.
 
 Model (per cell, per control step of length dt, for the cells under the disc):
     Ra_eq   = ra_unit * C_s * (F/F_ref)^alpha * (omega/omega_ref)^beta * (v/v_ref)^gamma * noise_cell
-    dh      = preston * F * omega * dt                       removed depth, um (Preston-like)
-    Ra     <- Ra_eq + (Ra - Ra_eq) * exp(-dh / relax_depth)  roughness relaxes with removal
+    dh      = gain * preston * F * omega * dt                removed depth, um (Preston-like; gain = the
+                                                             region's removal_gain, 1 on flat faces)
+    Ra     <- Ra_eq + (Ra - Ra_eq) * exp(-dh / (gain * relax_depth))   roughness relaxes with removal
     depth  += dh;  dust += dust_per_um * dh;  dwell += dt
 F, omega and v are the *achieved* normal force (N), spindle speed (rpm) and feed (m/s).
 Dust under the vacuum nozzle decays as dust <- dust * exp(-pickup_rate * dt).
@@ -154,27 +155,30 @@ class SquareTopGeometry:
 
 
 class RimChamferGeometry:
-    """The 45 deg chamfer along the four inner edges of a square cavity opening (section frame, m).
+    """The chamfer along the four inner edges of a square cavity opening (section frame, m).
 
-    Each edge's bevel centre line runs at height ``rim_z - leg / 2``, ``leg / 2`` outside the
+    Each bevel runs from the rim top, ``run`` outside the opening, down to the cavity wall, ``drop``
+    below the rim; its centre line is at height ``rim_z - drop / 2``, ``run / 2`` outside the
     opening. Coordinates are 3-D local points; ``edge_distance`` is the distance from a point to
     the nearest bevel centre line (within its span), so a band ``[0, b]`` is a strip along it.
     ``normals`` (4, 3): each bevel's outward (into the cavity, up) unit normal; ``directions``
     (4, 3): the edge directions, counter-clockwise seen from above.
     """
 
-    def __init__(self, opening_half: float, leg: float, rim_z: float, span: float,
+    def __init__(self, opening_half: float, run: float, drop: float, rim_z: float, span: float,
                  points_per_edge: tuple[int, ...] = (3, 2, 3, 2), point_spread: float = 0.5):
         self.points_per_edge, self.point_spread = tuple(points_per_edge), float(point_spread)
         self.size = float(opening_half)
-        self.leg, self.rim_z, self.span = float(leg), float(rim_z), float(span)
-        c = opening_half + leg / 2
-        z = rim_z - leg / 2
-        s = 1 / math.sqrt(2)
+        self.run, self.drop, self.rim_z, self.span = float(run), float(drop), float(rim_z), float(span)
+        c = opening_half + run / 2
+        z = rim_z - drop / 2
+        L = math.hypot(run, drop)
+        h, v = run / L, drop / L   # normal components: vertical (from the run), horizontal (from the drop)
         # edge k: centre line point, direction, bevel normal (edges at -y, +x, +y, -x)
         self.centers = torch.tensor([[0.0, -c, z], [c, 0.0, z], [0.0, c, z], [-c, 0.0, z]])
         self.directions = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, -1.0, 0]])
-        self.normals = torch.tensor([[0.0, s, s], [-s, 0.0, s], [0.0, -s, s], [s, 0.0, s]])
+        self.normals = torch.tensor([[0.0, v, h], [-v, 0.0, h], [0.0, -v, h], [v, 0.0, h]])
+        self.width = L   # m, bevel face width across the edge
 
     def _along(self, p: torch.Tensor):
         """Per-edge offsets of points p (..., 3): along-edge coordinate (..., 4), distance to line (..., 4)."""
@@ -286,7 +290,9 @@ class SurfaceRegion:
         dh = self.removal_gain * rates.preston * torch.clamp(F, min=0.0) * torch.clamp(omega, min=0.0) * dt  # (N,)
         dh = dh.unsqueeze(1) * weights
         target = ra_eq * self.eq_noise
-        self.ra = target + (self.ra - target) * torch.exp(-dh / rates.relax_depth)
+        # the surface texture relaxes per unit of *ordinary* removal: a region whose removal is
+        # concentrated (removal_gain > 1) loses depth faster without re-texturing faster
+        self.ra = target + (self.ra - target) * torch.exp(-(dh / self.removal_gain) / rates.relax_depth)
         self.depth = self.depth + dh
         made = rates.dust_per_um * dh
         self.dust = self.dust + made
@@ -322,10 +328,11 @@ class SurfaceRegion:
 class ChamferRegion(SurfaceRegion):
     """A chamfer strip whose cells also carry a burr and a chamfer width.
 
-    Removal first takes the burr off, then widens the 45 deg bevel:
+    Removal first takes the burr off, then widens the bevel:
         burr  = max(burr0 - depth, 0)                                  um
         width = width0 + width_per_um * max(depth - burr0, 0)          mm
-    ``removal_gain`` scales the Preston removal (a narrow bevel concentrates the disc's pressure).
+    ``removal_gain`` scales the Preston removal (a narrow bevel concentrates the disc's pressure);
+    roughness relaxes with the unscaled removal, as on a flat face.
     """
 
     def __init__(self, name: str, geometry, band, cell_size: float, n_points: int, num_envs: int, device,

@@ -15,6 +15,8 @@ logic that is the same for every task:
   stage ``out_of_order``.
 * ``prompt(mask)`` records that the harness advanced the workflow into the current stage after a
   failed transition, and restarts that stage's clock.
+* ``skip_to(mask, target)`` jumps over the stages before ``target`` without judging them (the
+  harness's simplified workflows); they are recorded in ``skipped``.
 * Failure category of a failed stage: the first failure rule (task data file) whose flag is set,
   else OTH.
 """
@@ -71,11 +73,12 @@ class StageTracker:
         self.trans_success = torch.zeros(N, S, dtype=torch.bool, **z)
         self.trans_reason = torch.zeros(N, S, dtype=torch.long, **z)  # 0 ok/pending, 1 out_of_order, 2 not_started
         self.prompted = torch.zeros(N, S, dtype=torch.bool, **z)
+        self.skipped = torch.zeros(N, S, dtype=torch.bool, **z)
         self.elapsed = torch.zeros(N, **z)
 
     # ------------------------------------------------------------------ state
     _STATE = ("stage", "t_in_stage", "since_prev_end", "started", "ooo", "done", "success", "category", "flags",
-              "raw", "end_time", "trans_done", "trans_success", "trans_reason", "prompted", "elapsed")
+              "raw", "end_time", "trans_done", "trans_success", "trans_reason", "prompted", "skipped", "elapsed")
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         return {k: getattr(self, k) for k in self._STATE}
@@ -175,6 +178,18 @@ class StageTracker:
         self.t_in_stage[mask] = 0.0
         self.since_prev_end[mask] = 0.0
         self.started[mask, cur[mask]] = False
+
+    def skip_to(self, mask: torch.Tensor, target: int) -> None:
+        """Move envs ``mask`` from their current stage to ``target`` (0..S), marking the stages in
+        between as skipped (not done, not judged); clocks restart as after a stage end."""
+        S = self.num_stages
+        mask = mask & ~self.workflow_done
+        idx = torch.arange(S, device=self.device).unsqueeze(0)
+        jumped = mask.unsqueeze(1) & (idx >= self.stage.unsqueeze(1)) & (idx < int(target))
+        self.skipped |= jumped
+        self.stage = torch.where(mask, torch.full_like(self.stage, int(target)), self.stage)
+        self.t_in_stage[mask] = 0.0
+        self.since_prev_end[mask] = 0.0
 
     def transition_failure_category(self) -> torch.Tensor:
         """(N, S) category codes of failed transitions (always STF), 0 where ok or pending."""

@@ -59,3 +59,17 @@ def test_bad_options_are_rejected_with_the_valid_names():
         DemoConfig(task="cavity")
     with pytest.raises(ValueError, match="--n must be >= 1"):
         DemoConfig(n=0)
+
+
+def test_inner_cavity_demo_carries_labels_and_replays(tmp_path):
+    record(DemoConfig(task="inner", n=1, out=tmp_path, seed=31))
+    meta = json.loads((tmp_path / "inner_expert.json").read_text())
+    assert meta["env_info"]["env_id"] == "srdp_bench.tasks:InnerCavityFinishing-v1"
+    with h5py.File(tmp_path / "inner_expert.h5", "r") as f:
+        stage = f["traj_0/stage"][()]
+        assert set(np.unique(stage)) == set(range(len(meta["stage_names"]) + 1))
+    proc = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
+                           str(tmp_path / "inner_expert.h5"), "--use-env-states"], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "1/1=100.00%" in proc.stdout + proc.stderr

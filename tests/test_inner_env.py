@@ -124,7 +124,7 @@ def test_spindle_in_the_cavity_wall_is_reported_as_a_wall_collision(env):
 
 
 def test_chamfer_removal_takes_the_burr_off_before_widening():
-    geom = RimChamferGeometry(0.05, 0.01, 0.065, 0.04)
+    geom = RimChamferGeometry(0.05, 0.012, 0.007, 0.065, 0.04)
     cells = geom.cells(0.004)
     r = ChamferRegion("chamfer", geom, (0.0, 0.004), 0.004, 10, 1, "cpu", cells=cells, removal_gain=1.0,
                       width_per_um=0.002)
@@ -139,3 +139,16 @@ def test_chamfer_removal_takes_the_burr_off_before_widening():
     r.polish(w, torch.ones(1, 1), torch.tensor([30.0]), torch.tensor([1.0]), 1.0, rates)   # 50 um total
     assert float(r.burr()[0, 0]) == 0.0 and float(r.width()[0, 0]) == pytest.approx(0.35 + 0.002 * 20)
     assert float(r.width()[0, 1]) == pytest.approx(0.35)   # untouched cell keeps its width
+
+
+def test_random_actions_run_and_do_not_finish_the_workflow(env):
+    env.reset(seed=5)
+    space = env.action_space
+    space.seed(5)
+    for _ in range(200):
+        obs, _, term, trunc, info = env.step(torch.as_tensor(space.sample()))
+        assert torch.isfinite(obs).all()
+        if bool(term.any()) or bool(trunc.any()):
+            break
+    assert not bool(info["success"][0])
+    assert not bool(info["stage_success"][0].any())

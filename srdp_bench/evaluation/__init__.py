@@ -1,0 +1,11 @@
+"""The evaluation harness (``python -m srdp_bench.eval``), one job per module.
+
+* :mod:`.protocol` — protocol file (groups x trials, seeds, workflows, step limits), shards.
+* :mod:`.runner` — the episode loop, prompting, constraint monitoring; ``evaluate_policy``.
+* :mod:`.rows` — per-episode JSONL rows: atomic append, resume repair, shard merge.
+* :mod:`.metrics` — aggregates from rows (``summarize``), Wilson intervals.
+* :mod:`.tables` — Markdown tables (paper layout); :mod:`.plots` — PNG figures.
+* :mod:`.session` — run directories: fresh/resume, manifests, worker processes, final outputs.
+
+Library entry points for training code: ``runner.evaluate_policy`` and ``metrics.summarize``.
+"""
