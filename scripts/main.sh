@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up (idempotent, quick when already done), then the main job: evaluate the scripted expert on
-# the coating task. Extra arguments go to srdp_bench.eval.
+# both tasks under the paper protocol (3 groups x 8 trials each). Extra arguments go to srdp_bench.eval.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
-exec .venv/bin/python -m srdp_bench.eval --policy expert --task coating "$@"
+exec .venv/bin/python -m srdp_bench.eval --policy expert --task all "$@"

@@ -186,7 +186,8 @@ class ProcessMonitor:
         if not 0 <= stage < len(self.info.stages):
             return
         st = self.info.stages[stage]
-        if st.kind not in PROCESS_KINDS or a[self.ix["spindle"]] <= 0:
+        # monitored: the env's process mode (spindle on and a pressing force commanded)
+        if st.kind not in PROCESS_KINDS or a[self.ix["spindle"]] <= 0 or F < self.ix["process_min_force"]:
             return
         rec = self._stage(stage)
         rec["steps"] += 1
@@ -244,7 +245,8 @@ class ProcessMonitor:
 def _action_indices() -> dict[str, int]:
     from srdp_bench.tasks import process_controller as pc
 
-    return {"omega": pc.I_OMEGA, "feed": pc.I_FEED, "force": pc.I_FORCE, "spindle": pc.I_SPINDLE}
+    return {"omega": pc.I_OMEGA, "feed": pc.I_FEED, "force": pc.I_FORCE, "spindle": pc.I_SPINDLE,
+            "process_min_force": pc.PROCESS_MODE_MIN_FORCE}
 
 
 # ---------------------------------------------------------------------------- env hooks

@@ -201,7 +201,7 @@ def run_tables(s: dict) -> str:
         parts += ["### Chamfer widths (mm)", chamfer_table([(s["policy"], s)]), chamfer_location_table(s)]
     if s["violations"]:
         parts += ["### Constraint violations of the executed (F, v, ω) (share of monitored steps: polish/chamfer "
-                  "stages, spindle on)", violation_table([(s["policy"], s)], by_stage=True),
+                  "stages, process mode: spindle on, F >= 0.5 N)", violation_table([(s["policy"], s)], by_stage=True),
                   "### Executed commands and achieved process values", process_table(s)]
     if s["errors"]:
         parts += ["### Error rows", _table(["Group", "Trial", "Seed", "Where", "Error"],
