@@ -14,6 +14,7 @@ import sapien
 import torch
 
 from .robots import render_device_available
+from .scene_common import add_vertical_mount_link
 
 PANEL_COLOR = [0.78, 0.80, 0.72, 1.0]
 PAD_COLOR = [0.25, 0.25, 0.28, 1.0]
@@ -97,13 +98,7 @@ def build_cabin(scene, panel: dict, mount: dict, name: str = "cabin"):
     root = builder.create_link_builder()
     root.set_name(f"{name}_mount")
     root.add_box_collision(sapien.Pose([0, 0, -0.15]), half_size=[0.04, 0.04, 0.02], density=500)
-    link = builder.create_link_builder(root)
-    link.set_name(f"{name}_body")
-    # prismatic axis is the joint frame's x axis; rotate it onto world z
-    q_x_to_z = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]
-    link.set_joint_name(f"{name}_mount_joint")
-    link.set_joint_properties("prismatic", limits=[[-0.03, 0.03]], pose_in_parent=sapien.Pose(q=q_x_to_z),
-                              pose_in_child=sapien.Pose(q=q_x_to_z), friction=0.0, damping=0.0)
+    link = add_vertical_mount_link(builder, root, f"{name}_body", f"{name}_mount_joint")
     boxes = panel_boxes(panel)
     vol = sum(8 * h[0] * h[1] * h[2] for _, _, h in boxes)
     density = 0.75 * mount["mass"] / max(vol, 1e-9)

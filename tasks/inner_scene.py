@@ -15,6 +15,7 @@ import math
 import sapien
 
 from .robots import render_device_available
+from .scene_common import add_vertical_mount_link
 
 BODY_COLOR = [0.70, 0.72, 0.76, 1.0]
 BOSS_COLOR = [0.80, 0.62, 0.30, 1.0]
@@ -141,12 +142,7 @@ def build_fixture(scene, fix: dict, sec: dict, position, top: float, cradle_mass
     root.set_name(f"{name}_base")
     bh = fix["base_height"]
     _box(root, [0, 0, bh / 2], [fix["cradle_half"], fix["cradle_half"], bh / 2], FIXTURE_COLOR, 1000.0, visuals=visuals)
-    cradle = builder.create_link_builder(root)
-    cradle.set_name(f"{name}_cradle")
-    q_x_to_z = [math.cos(-math.pi / 4), 0.0, math.sin(-math.pi / 4), 0.0]
-    cradle.set_joint_name(f"{name}_mount_joint")
-    cradle.set_joint_properties("prismatic", limits=[[-0.03, 0.03]], pose_in_parent=sapien.Pose(q=q_x_to_z),
-                                pose_in_child=sapien.Pose(q=q_x_to_z), friction=0.0, damping=0.0)
+    cradle = add_vertical_mount_link(builder, root, f"{name}_cradle", f"{name}_mount_joint")
     ct, ch = fix["cradle_thickness"], fix["cradle_half"]
     plate_z = top - ct / 2
     boxes = [([0, 0, plate_z], [ch, ch, ct / 2])]
