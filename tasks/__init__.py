@@ -14,12 +14,13 @@ TASK_ENV_IDS = {"coating": "CoatingPolishing-v1", "inner": "InnerCavityFinishing
 _EXPERTS = {"CoatingPolishing-v1": CoatingExpert, "InnerCavityFinishing-v1": InnerExpert}
 
 
-def make_expert(env, seed: int = 0, faults: tuple[str, ...] = ()):
-    """Scripted expert for the unwrapped task env ``env``; ``faults`` as in the task's expert."""
+def make_expert(env, seed: int = 0, faults: tuple[str, ...] = (), process_override=None):
+    """Scripted expert for the unwrapped task env ``env``; ``faults`` and ``process_override``
+    (process-stage name -> fixed (F N, v m/s, omega rpm)) as in ``tasks/expert_common.py``."""
     env_id = env.spec.id if env.spec is not None else None
     if env_id not in _EXPERTS:
         raise KeyError(f"no scripted expert for env {env_id!r}; known: {', '.join(_EXPERTS)}")
-    return _EXPERTS[env_id](env, seed=seed, faults=faults)
+    return _EXPERTS[env_id](env, seed=seed, faults=faults, process_override=process_override)
 
 
 __all__ = ["coating_polishing", "inner_cavity_finishing", "TASK_ENV_IDS", "make_expert"]

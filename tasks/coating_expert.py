@@ -87,11 +87,11 @@ class CoatingExpert(ScriptedExpert):
 
     FAULTS = FAULTS
 
-    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = ()):
+    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = (), process_override=None):
         self.polish_stages = [s for s in env.cfg.stages if s.kind == "polish"]
         self._curves: dict[tuple[str, float], tuple[torch.Tensor, torch.Tensor]] = {}  # offset curves, sampled
         self._left_down_rotvec = matrix_to_axis_angle(LEFT_DOWN.unsqueeze(0))[0]
-        super().__init__(env, seed, faults)
+        super().__init__(env, seed, faults, process_override)
 
     def _new_plan(self, rng: np.random.Generator) -> _EnvPlan:
         return _EnvPlan(OperatorStyle.draw(rng, tuple(self.polish_stages[0]["force_band"])))
@@ -219,9 +219,9 @@ class CoatingExpert(ScriptedExpert):
             p, n = self._region_point(i, region, plan.path_phase, offset, 0.0)
             a[SL_P_RIGHT] = p
             a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
-            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
-            a[I_FORCE], a[I_FEED] = s.force, self._feed(plan, st)
-            if float(env.force_meas[i]) > 0.6 * s.force:
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
+            a[I_FORCE], a[I_FEED] = self._force(st, s.force), self._feed(plan, st)
+            if float(env.force_meas[i]) > 0.6 * self._force(st, s.force):
                 plan.phase = prefix + "traverse"
         elif step == "traverse":
             v = self._feed(plan, st)
@@ -231,8 +231,8 @@ class CoatingExpert(ScriptedExpert):
             p, n = self._region_point(i, region, look, offset, 0.0)
             a[SL_P_RIGHT] = p
             a[SL_R_RIGHT] = matrix_to_axis_angle(self._tool_rotation(n, i).unsqueeze(0))[0]
-            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
-            a[I_FORCE], a[I_FEED] = s.force, v
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
+            a[I_FORCE], a[I_FEED] = self._force(st, s.force), v
             if "chatter" in self.faults:
                 lo, hi = st["force_band"]
                 a[I_FORCE] = hi if int(plan.t / self.dt) // 2 % 2 else lo

@@ -41,14 +41,22 @@ class PlanBase:
 
 class ScriptedExpert:
     """Base of the task experts. ``env`` is the unwrapped task env; ``seed`` drives the style;
-    ``faults`` names entries of the subclass's ``FAULTS`` that make it err on purpose."""
+    ``faults`` names entries of the subclass's ``FAULTS`` that make it err on purpose;
+    ``process_override`` maps process-stage names to fixed commands ``(F N, v m/s, omega rpm)``
+    used instead of the operator's choices (calibration passes)."""
 
     FAULTS: dict[str, str] = {}
 
-    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = ()):
+    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = (),
+                 process_override: dict[str, tuple[float, float, float]] | None = None):
         unknown = [f for f in faults if f not in self.FAULTS]
         if unknown:
             raise ValueError(f"unknown expert faults {unknown}; valid: {', '.join(self.FAULTS)}")
+        process = {st.name for st in env.cfg.stages if st.kind in ("polish", "chamfer")}
+        bad = sorted(set(process_override or {}) - process)
+        if bad:
+            raise ValueError(f"process_override names {bad}; process stages: {', '.join(sorted(process))}")
+        self.override = dict(process_override or {})
         self.faults = frozenset(faults)
         self.env = env
         self.seed = seed
@@ -100,9 +108,19 @@ class ScriptedExpert:
         y = torch.linalg.cross(z, x)
         return torch.stack([x, y, z], dim=1)
 
+    def _force(self, st, preferred: float) -> float:
+        """Normal force (N) commanded in stage ``st``: the override's, else ``preferred``."""
+        return self.override[st.name][0] if st.name in self.override else preferred
+
+    def _rpm(self, st) -> float:
+        """Spindle speed (rpm) commanded in stage ``st``: the override's, else the stage preset."""
+        return self.override[st.name][2] if st.name in self.override else st["spindle_rpm"]
+
     def _feed(self, plan: PlanBase, st) -> float:
-        """Feed (m/s) for stage ``st``: nominal iso-roughness feed at the preferred force, with the
-        operator's error and slow drift, inside the feed band."""
+        """Feed (m/s) for stage ``st``: the override's; else the nominal iso-roughness feed at the
+        preferred force, with the operator's error and slow drift, inside the feed band."""
+        if st.name in self.override:
+            return self.override[st.name][1]
         law, s = self.env.law, plan.style
         v = law.feed_for(st["target_ra"], s.force, st["spindle_rpm"], st["stage_factor"]) * (1 + s.feed_error)
         if "slow_feed" in self.faults:

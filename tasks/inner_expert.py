@@ -118,10 +118,10 @@ class InnerExpert(ScriptedExpert):
 
     FAULTS = FAULTS
 
-    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = ()):
+    def __init__(self, env, seed: int = 0, faults: tuple[str, ...] = (), process_override=None):
         stages = {s.kind: s for s in env.cfg.stages}
         self.chamfer_st, self.boss_st = stages["chamfer"], stages["polish"]
-        super().__init__(env, seed, faults)
+        super().__init__(env, seed, faults, process_override)
 
     def _new_plan(self, rng):
         return _Plan(InnerStyle.draw(rng, tuple(self.boss_st["force_band"]), tuple(self.chamfer_st["force_band"])))
@@ -329,8 +329,9 @@ class InnerExpert(ScriptedExpert):
         return self._fix_point(i, p[0] + BEVEL_DOWNSLOPE * down), self._fix_R[i] @ n[0]
 
     def _process_cmd(self, a: torch.Tensor, plan: _Plan, st, force: float) -> None:
-        a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
-        a[I_FORCE], a[I_FEED] = force, self._feed_at(plan, st, force)
+        """Spindle on at the stage's speed, the stage's force (``force`` unless overridden) and feed."""
+        a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
+        a[I_FORCE], a[I_FEED] = self._force(st, force), self._feed_at(plan, st, force)
 
     def _feed_at(self, plan: _Plan, st, force: float) -> float:
         saved = plan.style.force
@@ -367,7 +368,7 @@ class InnerExpert(ScriptedExpert):
             _, n = self._bevel_target(i, edge, -t_end, BEVEL_APPROACH)
             p = self._fix_point(i, [0.0, 0.0, sec["wall_top"] + TRANSFER_HEIGHT])
             a[SL_P_RIGHT] = p
-            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]   # the spindle keeps running between edges
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)   # the spindle keeps running between edges
             if torch.linalg.norm(right - p) < 0.01:
                 a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
                 R_now = env.controller.ref_rot[i, 1].cpu()
@@ -378,7 +379,7 @@ class InnerExpert(ScriptedExpert):
             p, n = self._bevel_target(i, edge, plan.edge_t, BEVEL_APPROACH)
             a[SL_P_RIGHT] = p
             a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
-            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
             R_now = env.controller.ref_rot[i, 1].cpu()
             aligned = float((R_now[:, 2] * -n).sum()) > math.cos(0.03)
             if torch.linalg.norm(right - p) < 0.004 and aligned:
@@ -388,7 +389,7 @@ class InnerExpert(ScriptedExpert):
             a[SL_P_RIGHT] = p
             a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
             self._process_cmd(a, plan, st, s.chamfer_force)
-            if float(env.force_meas[i]) > 0.6 * s.chamfer_force:
+            if float(env.force_meas[i]) > 0.6 * self._force(st, s.chamfer_force):
                 self._go(plan, "ch_traverse")
         elif step == "traverse":
             v = self._feed_at(plan, st, s.chamfer_force)
@@ -413,7 +414,7 @@ class InnerExpert(ScriptedExpert):
             p, n = self._bevel_target(i, edge, plan.edge_t, BEVEL_APPROACH)
             a[SL_P_RIGHT] = p
             a[SL_R_RIGHT] = self._bevel_rotation(i, edge, n)
-            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
             if torch.linalg.norm(right - p) < 0.006:
                 plan.edge_count += 1
                 if plan.edge_count < edges:
@@ -441,13 +442,13 @@ class InnerExpert(ScriptedExpert):
             plan.line = 0
             p = self._boss_point(i, -half, lines[0], 0.03)
             a[SL_P_RIGHT] = p
-            a[I_SPINDLE], a[I_OMEGA] = 1.0, st["spindle_rpm"]
+            a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
             if torch.linalg.norm(right - p) < 0.004:
                 self._go(plan, "bo_descend")
         elif step == "descend":
             a[SL_P_RIGHT] = self._boss_point(i, -half, lines[0], 0.0)
             self._process_cmd(a, plan, st, s.force)
-            if float(env.force_meas[i]) > 0.6 * s.force:
+            if float(env.force_meas[i]) > 0.6 * self._force(st, s.force):
                 self._go(plan, "bo_traverse")
         elif step == "traverse":
             local = self._fix_R[i].T @ (right - self._fix_p[i])
