@@ -3,6 +3,6 @@
 Importing this package registers every built-in policy with :mod:`srdp_bench.policies`.
 """
 
-from . import expert
+from . import dp, expert
 
-__all__ = ["expert"]
+__all__ = ["dp", "expert"]

@@ -15,6 +15,13 @@ Measures, in one process:
     construction and every step until ``terminated | truncated``), checked against
     ``EXPERT_BUDGET_S`` per episode.
 
+(c) with ``--policy NAME [NAME ...]`` (e.g. ``--policy dp``): each policy's action-chunk latency
+    (p50/p95 over ``--chunks`` chunks after ``--chunk-warmup`` untimed ones, in the task env, one
+    torch thread as in evaluation) and its training throughput (samples/s of the real training
+    step over ``--train-steps`` steps after ``--train-warmup``, ``--train-threads`` threads), from
+    ``--checkpoint`` or the policy's shipped checkpoint; see :mod:`srdp_bench.policy_bench`.
+    Several names are measured in the same run, one after the other. ``--skip-step`` leaves out (a).
+
 It prints a table and, with ``--json PATH``, writes every raw timing plus hardware, platform and
 library versions. Budgets are reported, not enforced: the exit status is 0 whenever it ran.
 
@@ -39,16 +46,22 @@ from importlib.metadata import PackageNotFoundError, version as _pkg_version
 from pathlib import Path
 from typing import Annotated, Any
 
-import torch
-import tyro
+# Idle OpenMP threads sleep rather than spin (matters for the multi-threaded training-throughput
+# figure on a shared machine; the env timings run on one thread). Set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+import tyro  # noqa: E402
 
 #: task name (``--task``) -> gymnasium env id. The one place that names the tasks.
 TASK_ENV_IDS: dict[str, str] = {
     "coating": "CoatingPolishing-v1",
+    "inner": "InnerCavityFinishing-v1",
 }
 #: task name -> scripted expert, as "module:Class"; imported only when the expert is timed.
 TASK_EXPERTS: dict[str, str] = {
     "coating": "srdp_bench.tasks.coating_expert:CoatingExpert",
+    "inner": "srdp_bench.tasks.inner_expert:InnerExpert",
 }
 BASELINE_ENV_ID = "TwoRobotStackCube-v1"
 STEP_BUDGET_RATIO = 1.5  # ours / baseline, median control-step time
@@ -78,6 +91,21 @@ class BenchConfig:
     """base seed for resets and random actions (repeat i uses seed+i)"""
     json: Path | None = None
     """write all raw timings and system info to this JSON file"""
+    policy: tuple[str, ...] = ()
+    """also time these policies' action-chunk latency and training throughput (e.g. dp)"""
+    checkpoint: Path | None = None
+    """checkpoint for --policy (default: the policy's shipped checkpoint for the task)"""
+    chunks: int = 50
+    """timed action chunks per policy"""
+    chunk_warmup: int = 5
+    """untimed chunks before them"""
+    train_steps: int = 30
+    """timed training steps per policy"""
+    train_warmup: int = 5
+    train_threads: int = 2
+    """torch threads for the training-throughput figure"""
+    skip_step: bool = False
+    """do not time the env control step"""
 
 
 def task_env_id(task: str) -> str:
@@ -269,21 +297,22 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
         "env_kwargs": ENV_KWARGS,
         "system": system_info(),
     }
-    print(f"control-step timing: {env_id} vs {BASELINE_ENV_ID}, {cfg.repeats} interleaved repeats "
-          f"x {cfg.steps} steps after {cfg.warmup} warm-up")
-    ours, base = measure_step_times(
-        [env_id, BASELINE_ENV_ID], steps=cfg.steps, repeats=cfg.repeats, warmup=cfg.warmup,
-        seed=cfg.seed, log=print,
-    )
-    ratio = ours["median_s"] / base["median_s"]
-    # Back-to-back repeats share the machine's state, so their ratio is steadier than the ratio
-    # of medians on a noisy (virtual) machine; recorded alongside, the verdict uses ``ratio``.
-    paired = [a["mean_s"] / b["mean_s"] for a, b in zip(ours["repeats"], base["repeats"])]
-    record["step"] = {
-        "ours": ours, "baseline": base, "ratio": ratio, "paired_ratios": paired,
-        "paired_ratio_median": statistics.median(paired), "budget_ratio": STEP_BUDGET_RATIO,
-        "within_budget": ratio <= STEP_BUDGET_RATIO,
-    }
+    if not cfg.skip_step:
+        print(f"control-step timing: {env_id} vs {BASELINE_ENV_ID}, {cfg.repeats} interleaved repeats "
+              f"x {cfg.steps} steps after {cfg.warmup} warm-up")
+        ours, base = measure_step_times(
+            [env_id, BASELINE_ENV_ID], steps=cfg.steps, repeats=cfg.repeats, warmup=cfg.warmup,
+            seed=cfg.seed, log=print,
+        )
+        ratio = ours["median_s"] / base["median_s"]
+        # Back-to-back repeats share the machine's state, so their ratio is steadier than the ratio
+        # of medians on a noisy (virtual) machine; recorded alongside, the verdict uses ``ratio``.
+        paired = [a["mean_s"] / b["mean_s"] for a, b in zip(ours["repeats"], base["repeats"])]
+        record["step"] = {
+            "ours": ours, "baseline": base, "ratio": ratio, "paired_ratios": paired,
+            "paired_ratio_median": statistics.median(paired), "budget_ratio": STEP_BUDGET_RATIO,
+            "within_budget": ratio <= STEP_BUDGET_RATIO,
+        }
     if not cfg.skip_expert:
         expert_spec = TASK_EXPERTS.get(cfg.task)
         if expert_spec is None:
@@ -294,15 +323,30 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             ex.update(expert=expert_spec, budget_s=EXPERT_BUDGET_S, within_budget=ex["max_s"] <= EXPERT_BUDGET_S)
             record["expert"] = ex
 
+    if cfg.policy:
+        from srdp_bench.policy_bench import measure_chunk_latency, measure_train_throughput
+
+        record["policies"] = {}
+        for name in cfg.policy:
+            print(f"policy {name}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} warm-up) "
+                  f"and training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
+            lat = measure_chunk_latency(name, cfg.task, cfg.checkpoint, chunks=cfg.chunks, warmup=cfg.chunk_warmup,
+                                        seed=cfg.seed, env_kwargs=ENV_KWARGS)
+            thr = measure_train_throughput(name, cfg.task, cfg.checkpoint, steps=cfg.train_steps,
+                                           warmup=cfg.train_warmup, threads=cfg.train_threads)
+            record["policies"][name] = {"chunk_latency": lat, "train_throughput": thr}
+
     # ---- table ----
-    print()
-    print(f"{'env':<26}{'median ms/step':>15}{'min':>9}{'max':>9}{'make s':>9}")
-    for res in (ours, base):
-        print(f"{res['env_id']:<26}{res['median_s'] * 1e3:>15.3f}{res['min_s'] * 1e3:>9.3f}"
-              f"{res['max_s'] * 1e3:>9.3f}{res['make_s']:>9.2f}")
-    print(f"ratio ours/baseline: {ratio:.2f}x (budget {STEP_BUDGET_RATIO:.2f}x) "
-          f"{_verdict(record['step']['within_budget'])}")
-    print(f"median of per-repeat ratios: {record['step']['paired_ratio_median']:.2f}x")
+    if "step" in record:
+        ours, base, ratio = record["step"]["ours"], record["step"]["baseline"], record["step"]["ratio"]
+        print()
+        print(f"{'env':<26}{'median ms/step':>15}{'min':>9}{'max':>9}{'make s':>9}")
+        for res in (ours, base):
+            print(f"{res['env_id']:<26}{res['median_s'] * 1e3:>15.3f}{res['min_s'] * 1e3:>9.3f}"
+                  f"{res['max_s'] * 1e3:>9.3f}{res['make_s']:>9.2f}")
+        print(f"ratio ours/baseline: {ratio:.2f}x (budget {STEP_BUDGET_RATIO:.2f}x) "
+              f"{_verdict(record['step']['within_budget'])}")
+        print(f"median of per-repeat ratios: {record['step']['paired_ratio_median']:.2f}x")
     if "expert" in record:
         ex = record["expert"]
         print()
@@ -311,6 +355,14 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             print(f"{'seed ' + str(ep['seed']):<26}{ep['wall_s']:>9.2f}{ep['steps']:>8}{str(ep['success']):>9}")
         print(f"slowest episode: {ex['max_s']:.2f} s (budget {EXPERT_BUDGET_S:.0f} s) "
               f"{_verdict(ex['within_budget'])}")
+    if "policies" in record:
+        print()
+        print(f"{'policy':<12}{'chunk p50 ms':>13}{'p95 ms':>9}{'ms/step':>9}{'threads':>9}"
+              f"{'train samples/s':>17}{'threads':>9}")
+        for name, r in record["policies"].items():
+            lat, thr = r["chunk_latency"], r["train_throughput"]
+            print(f"{name:<12}{lat['p50_ms']:>13.2f}{lat['p95_ms']:>9.2f}{lat['per_step_ms']:>9.2f}{lat['threads']:>9}"
+                  f"{thr['samples_per_s']:>17.1f}{thr['threads']:>9}")
     if cfg.json is not None:
         cfg.json.parent.mkdir(parents=True, exist_ok=True)
         cfg.json.write_text(_json.dumps(record, indent=1) + "\n")
@@ -324,6 +376,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         task_env_id(cfg.task)
         if cfg.steps < 1 or cfg.repeats < 1 or cfg.warmup < 0 or cfg.episodes < 1:
             raise ValueError("need --steps >= 1, --repeats >= 1, --warmup >= 0, --episodes >= 1")
+        if cfg.chunks < 1 or cfg.chunk_warmup < 0 or cfg.train_steps < 1 or cfg.train_warmup < 0 or cfg.train_threads < 1:
+            raise ValueError("need --chunks >= 1, --chunk-warmup >= 0, --train-steps >= 1, --train-warmup >= 0, "
+                             "--train-threads >= 1")
+        if cfg.checkpoint is not None and len(cfg.policy) != 1:
+            raise ValueError("--checkpoint needs exactly one --policy")
     except ValueError as e:
         print(f"srdp_bench.bench: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,176 @@
+"""Action codec: the env's flat action <-> the representation the diffusion model denoises.
+
+Orientation targets in the env's action are axis-angle vectors. Axis-angle is discontinuous at a
+rotation angle of pi: the polishing tool points down, about pi from the world frame, and the
+scripted expert's right-arm target flips between (+3.1, ., .) and (-3.1, ., .) from one step to
+the next for the same physical orientation. Regressing (or denoising) such a target averages the
+two branches into a wrong orientation. As Diffusion Policy does for absolute rotations, every
+axis-angle triplet is encoded as the continuous 6-D rotation representation (the first two columns
+of the rotation matrix; Zhou et al., 2019) and decoded by Gram-Schmidt back to a rotation matrix
+and axis-angle. Other dimensions pass through unchanged.
+
+Binary command dimensions (the tool modes ``u``, which the env thresholds at 0) can be declared
+with their two demonstrated values ``(off, on)``: they pass through encoding unchanged, and decoding
+snaps a sample to ``on`` if it is at least the midpoint of the two, else to ``off``. A diffusion
+sample of a two-valued target lands *near* a value, not on it; the scripted expert commands
+``off = 0`` for the spindle and the vacuum, exactly at the env's threshold, so an unsnapped sample
+a hair above it would switch the tool on. The midpoint is where the demonstrations put the
+decision; the result is always one of the two values the expert used.
+
+The encoded layout replaces each triplet in place by six numbers, so later indices shift by +3 per
+triplet before them: :meth:`ActionCodec.encoded_index` maps an env-action index (e.g. the force
+``F`` at 14) to its index in the encoded action (20 with two triplets at 6 and 9). Hooks that work
+on sampled actions (guidance, projection) use it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+
+def axis_angle_to_matrix(v: torch.Tensor) -> torch.Tensor:
+    """(..., 3) axis-angle -> (..., 3, 3) rotation matrix (Rodrigues; exact near 0)."""
+    theta = torch.linalg.norm(v, dim=-1, keepdim=True)
+    small = theta < 1e-8
+    axis = v / torch.where(small, torch.ones_like(theta), theta)
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*v.shape[:-1], 3, 3)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(K.shape)
+    R = eye + s * K + (1 - c) * (K @ K)
+    return torch.where(small[..., None], eye + _skew(v), R)
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*v.shape[:-1], 3, 3)
+
+
+def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation matrix -> (..., 3) axis-angle with angle in [0, pi], stable near 0 and pi
+    (through a unit quaternion chosen by Shepperd's method, w >= 0)."""
+    m = R
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    cands = torch.stack([
+        torch.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
+        torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                     m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
+        torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
+                     1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]], -1),
+        torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1],
+                     1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1),
+    ], dim=-2)  # (..., 4, 4): each row is 4|q|*q_pivot * q for one pivot
+    diag = torch.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
+    best = diag.argmax(-1)
+    q = torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    q = q / torch.linalg.norm(q, dim=-1, keepdim=True)
+    q = torch.where(q[..., :1] < 0, -q, q)
+    w, xyz = q[..., 0], q[..., 1:]
+    s = torch.linalg.norm(xyz, dim=-1)
+    angle = 2 * torch.atan2(s, w)
+    scale = torch.where(s > 1e-8, angle / s.clamp(min=1e-12), 2.0 / w.clamp(min=1e-12))
+    return xyz * scale[..., None]
+
+
+def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 6): first column, then second column."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt (any non-degenerate input gives a rotation)."""
+    a, b = d6[..., :3], d6[..., 3:]
+    x = a / torch.linalg.norm(a, dim=-1, keepdim=True).clamp(min=1e-8)
+    b = b - (x * b).sum(-1, keepdim=True) * x
+    y = b / torch.linalg.norm(b, dim=-1, keepdim=True).clamp(min=1e-8)
+    z = torch.linalg.cross(x, y, dim=-1)
+    return torch.stack([x, y, z], dim=-1)
+
+
+class ActionCodec:
+    """Encodes the axis-angle triplets starting at ``rotvec_starts`` as 6-D rotations (see module doc)."""
+
+    def __init__(self, raw_dim: int, rotvec_starts: Sequence[int] = (),
+                 binary: dict[int, tuple[float, float]] | None = None):
+        starts = sorted(int(s) for s in rotvec_starts)
+        if any(s < 0 or s + 3 > raw_dim for s in starts) or any(b - a < 3 for a, b in zip(starts, starts[1:])):
+            raise ValueError(f"rotvec triplets at {starts} do not fit a {raw_dim}-d action without overlap")
+        self.raw_dim, self.rotvec_starts = int(raw_dim), tuple(starts)
+        self.encoded_dim = self.raw_dim + 3 * len(starts)
+        self.binary: dict[int, tuple[float, float]] = {}
+        for i, (off, on) in (binary or {}).items():
+            i = int(i)
+            if not 0 <= i < raw_dim or any(s <= i < s + 3 for s in starts):
+                raise ValueError(f"binary dimension {i} is outside the action or inside a rotation triplet")
+            if not float(off) < float(on):
+                raise ValueError(f"binary dimension {i}: need off < on, got ({off}, {on})")
+            self.binary[i] = (float(off), float(on))
+
+    @classmethod
+    def fit(cls, actions: torch.Tensor, rotvec_starts: Sequence[int] = (), binary_dims: Sequence[int] = ()) -> "ActionCodec":
+        """Codec for demo ``actions`` (N, A): each binary dimension's ``(off, on)`` is its (min, max) there.
+
+        A binary dimension must take at least two values; values between them (the expert's gripper
+        uses -1 and 0 for open, 1 for closed) decode to whichever end their side of the midpoint is.
+        """
+        binary = {}
+        for i in binary_dims:
+            vals = torch.unique(actions[:, int(i)])
+            if vals.numel() < 2:
+                raise ValueError(f"action dimension {i} is constant in the demos ({vals.tolist()}); "
+                                 f"it cannot be a binary dimension")
+            binary[int(i)] = (float(vals[0]), float(vals[-1]))
+        return cls(actions.shape[-1], rotvec_starts, binary)
+
+    def encoded_index(self, i: int) -> int:
+        """Index in the encoded action of env-action dimension ``i`` (not inside a rotation triplet)."""
+        if any(s <= i < s + 3 for s in self.rotvec_starts):
+            raise ValueError(f"action dimension {i} is part of a rotation triplet")
+        return i + 3 * sum(1 for s in self.rotvec_starts if s < i)
+
+    def encode(self, a: torch.Tensor) -> torch.Tensor:
+        if a.shape[-1] != self.raw_dim:
+            raise ValueError(f"expected {self.raw_dim}-d actions, got {a.shape[-1]}")
+        if not self.rotvec_starts:
+            return a
+        parts, prev = [], 0
+        for s in self.rotvec_starts:
+            parts += [a[..., prev:s], matrix_to_rot6d(axis_angle_to_matrix(a[..., s:s + 3]))]
+            prev = s + 3
+        parts.append(a[..., prev:])
+        return torch.cat(parts, dim=-1)
+
+    def decode(self, e: torch.Tensor) -> torch.Tensor:
+        if e.shape[-1] != self.encoded_dim:
+            raise ValueError(f"expected {self.encoded_dim}-d encoded actions, got {e.shape[-1]}")
+        if self.binary:
+            e = e.clone()
+            for i, (off, on) in self.binary.items():
+                j = self.encoded_index(i)
+                e[..., j] = torch.where(e[..., j] >= 0.5 * (off + on), torch.full_like(e[..., j], on),
+                                        torch.full_like(e[..., j], off))
+        if not self.rotvec_starts:
+            return e
+        parts, j, prev = [], 0, 0
+        for s in self.rotvec_starts:
+            n = s - prev
+            parts.append(e[..., j:j + n])
+            j += n
+            parts.append(matrix_to_axis_angle(rot6d_to_matrix(e[..., j:j + 6])))
+            j += 6
+            prev = s + 3
+        parts.append(e[..., j:])
+        return torch.cat(parts, dim=-1)
+
+    def state_dict(self) -> dict:
+        return {"raw_dim": self.raw_dim, "rotvec_starts": list(self.rotvec_starts),
+                "binary": {str(i): [off, on] for i, (off, on) in sorted(self.binary.items())}}
+
+    @classmethod
+    def from_state_dict(cls, d: dict) -> "ActionCodec":
+        binary = {int(i): (float(v[0]), float(v[1])) for i, v in (d.get("binary") or {}).items()}
+        return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary)

@@ -1,0 +1,134 @@
+"""Policy-side benchmarks used by ``python -m srdp_bench.bench --policy NAME``.
+
+* :func:`measure_chunk_latency`: wall time of the ``act`` calls that predict a new action chunk
+  (observation normalisation, the sampling loop with every hook the policy uses, unnormalisation,
+  decoding), as the harness sees them, in the task env with the bench's settings. The env is
+  stepped with the policy's own actions between chunks (untimed), so the observations are real;
+  the first ``warmup`` chunks are dropped. Reports p50/p95/mean/max in ms and the torch threads.
+* :func:`measure_train_throughput`: training samples per second of the method's real training step
+  (:class:`srdp_bench.training.Run`: batch gather, normalisation, loss, backward, AdamW, EMA) with
+  the network size and batch of the policy's checkpoint (or the defaults), on the demo file when
+  it exists, else on a synthetic file of the same shapes (the step cost does not depend on values).
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def _quantile(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    pos = (len(s) - 1) * q
+    lo, hi = int(pos), min(int(pos) + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+
+
+def _stats_ms(xs: list[float]) -> dict[str, float]:
+    return {"p50_ms": 1e3 * _quantile(xs, 0.5), "p95_ms": 1e3 * _quantile(xs, 0.95),
+            "mean_ms": 1e3 * statistics.fmean(xs), "max_ms": 1e3 * max(xs), "n": len(xs)}
+
+
+def measure_chunk_latency(policy_name: str, task: str, checkpoint: Path | None = None, *, chunks: int = 50,
+                          warmup: int = 5, seed: int = 0, threads: int = 1, env_kwargs: dict | None = None) -> dict[str, Any]:
+    import gymnasium as gym
+
+    import srdp_bench.tasks  # noqa: F401  (registers the envs)
+    from srdp_bench.policies import make_policy
+    from srdp_bench.tasks import TASK_ENV_IDS
+
+    if chunks < 1 or warmup < 0:
+        raise ValueError("need chunks >= 1 and warmup >= 0")
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    kw = env_kwargs or dict(obs_mode="state", sim_backend="physx_cpu", render_backend="none")
+    env = gym.make(TASK_ENV_IDS[task], **kw)
+    try:
+        policy = make_policy(policy_name, env, task, checkpoint)
+        if not hasattr(policy, "queue"):
+            raise ValueError(f"policy {policy_name!r} does not predict action chunks")
+        obs, _ = env.reset(seed=seed)
+        policy.reset(seed=seed)
+        times: list[float] = []
+        steps = 0
+        with torch.inference_mode():
+            while len(times) < warmup + chunks:
+                new_chunk = policy.queue.empty
+                t0 = time.perf_counter()
+                action = policy.act(obs)
+                dt = time.perf_counter() - t0
+                if new_chunk:
+                    times.append(dt)
+                obs, _, term, trunc, _ = env.step(action)
+                steps += 1
+                if bool(term.any()) or bool(trunc.any()):
+                    obs, _ = env.reset()
+                    policy.reset()
+    finally:
+        env.close()
+        torch.set_num_threads(old_threads)
+    timed = times[warmup:]
+    cfg = getattr(policy, "cfg", None)
+    out = {"policy": policy_name, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
+           "threads": threads, "warmup_chunks": warmup, "env_steps": steps, **_stats_ms(timed),
+           "per_step_ms": 1e3 * statistics.fmean(timed) / (cfg.action_horizon if cfg else 1), "chunk_s": timed}
+    if cfg is not None:
+        out.update(sampler=cfg.sampler, inference_steps=cfg.num_inference_steps, action_horizon=cfg.action_horizon,
+                   pred_horizon=cfg.pred_horizon)
+    return out
+
+
+def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | None = None, *,
+                             demos: Path | None = None, steps: int = 30, warmup: int = 5, threads: int = 2,
+                             batch_size: int | None = None) -> dict[str, Any]:
+    from srdp_bench.dataset import write_synthetic_demos
+    from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
+    from srdp_bench.tasks import TASK_ENV_IDS
+    from srdp_bench.training import Run, get_trainer
+
+    if steps < 1 or warmup < 0:
+        raise ValueError("need steps >= 1 and warmup >= 0")
+    trainer = get_trainer(policy_name)
+    ck = checkpoint if checkpoint is not None else default_checkpoint_path(policy_name, task)
+    stored: dict = {}
+    obs_dim, act_dim = 66, 18
+    if Path(ck).is_file():
+        payload = load_checkpoint(ck, policy=policy_name)
+        stored = payload["meta"].get("train_config", {})
+        obs_dim, act_dim = int(payload["obs_shape"][0]), int(payload["action_dim"])
+    demo_path = Path(demos) if demos else Path("demos") / task / f"{task}_expert.h5"
+    tmp = None
+    if not demo_path.is_file():
+        tmp = tempfile.TemporaryDirectory(prefix="srdp-bench-")
+        demo_path = write_synthetic_demos(Path(tmp.name) / "synthetic.h5", lengths=(300,) * 4, obs_dim=obs_dim,
+                                          action_dim=act_dim, env_id=TASK_ENV_IDS[task], pattern="smooth")
+    old_threads = torch.get_num_threads()
+    try:
+        over = dict(policy=policy_name, task=task, demos=(demo_path,), num_threads=threads, progress=False, out=None,
+                    export=None, resume=False)
+        if batch_size:
+            over["batch_size"] = batch_size
+        cfg = trainer.config_cls.from_dict(stored, **over)
+        run = Run(cfg, trainer, log=lambda *_: None)
+        for _ in range(warmup):
+            run.train_step()
+        t0 = time.perf_counter()
+        per: list[float] = []
+        for _ in range(steps):
+            t1 = time.perf_counter()
+            run.train_step()
+            per.append(time.perf_counter() - t1)
+        wall = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(old_threads)
+        if tmp is not None:
+            tmp.cleanup()
+    return {"policy": policy_name, "task": task, "threads": threads, "batch_size": cfg.batch_size,
+            "steps": steps, "warmup_steps": warmup, "samples_per_s": steps * cfg.batch_size / wall,
+            "step_p50_ms": 1e3 * _quantile(per, 0.5), "num_parameters": sum(p.numel() for p in run.model.parameters()),
+            "data": "demos" if tmp is None else "synthetic", "config_from": str(ck) if stored else "defaults"}

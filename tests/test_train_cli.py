@@ -1,0 +1,126 @@
+"""The training CLI end to end on a tiny synthetic demo file: outputs, checkpoint contents, resume, errors."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from srdp_bench.dataset import write_synthetic_demos
+from srdp_bench.diffusion.checkpoint import file_sha256, load_checkpoint
+from srdp_bench.train import main
+
+TINY = ["--model.down-dims", "16", "32", "--model.n-groups", "4", "--model.step-embed-dim", "16",
+        "--batch-size", "8", "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--log-every", "2"]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return write_synthetic_demos(tmp_path_factory.mktemp("demos") / "coating_expert.h5", lengths=(20, 26),
+                                 obs_dim=6, action_dim=18, pattern="smooth")
+
+
+def args(demos, out, *extra):
+    return ["--policy", "dp", "--task", "coating", "--demos", str(demos), "--out", str(out), *TINY, *extra]
+
+
+def test_cli_runs_end_to_end(demos, tmp_path):
+    out, export = tmp_path / "run", tmp_path / "ship" / "dp_coating.pt"
+    r = subprocess.run([sys.executable, "-m", "srdp_bench.train", *args(demos, out, "--steps", "6",
+                        "--checkpoint-every", "3", "--export", str(export))],
+                       capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["step"] == 6 and summary["samples_per_s"] > 0 and summary["windows"] == 46
+    assert list((out / "tb").glob("events.out.tfevents.*")), "tensorboard logs"
+    ship = load_checkpoint(export, policy="dp", kind="export")
+    assert export.read_bytes() == (out / "final.pt").read_bytes()
+    assert "train_state" not in ship and all(v.dtype == torch.float16 for v in ship["model"].values()
+                                               if v.is_floating_point())
+    meta = ship["meta"]
+    assert meta["env_id"] == "srdp_bench.tasks:CoatingPolishing-v1" and meta["task_version"] == "synthetic-0"
+    assert meta["data"]["files"][0]["sha256"] == file_sha256(demos)
+    assert meta["train_config"]["steps"] == 6 and meta["train_config"]["model"]["down_dims"] == [16, 32]
+    assert "protocol_version" in meta
+    assert ship["action_codec"]["rotvec_starts"] == [6, 9] and set(ship["action_codec"]["binary"]) == {"15", "16", "17"}
+    assert set(ship["normalizer"]) == {"obs", "action"}
+    last = load_checkpoint(out / "last.pt", kind="train")
+    assert {"optimizer", "lr_scheduler", "ema", "generator", "step"} <= set(last["train_state"])
+
+
+def _weights(path):
+    p = load_checkpoint(path, kind="train")
+    return p["model"], p["train_state"]["model"], p["train_state"]["step"]
+
+
+def test_resume_reproduces_the_uninterrupted_run(demos, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(args(demos, a, "--steps", "10")) == 0
+    assert main(args(demos, b, "--steps", "10", "--stop-after", "4")) == 0
+    assert _weights(b / "last.pt")[2] == 4
+    assert main(args(demos, b, "--steps", "10", "--resume")) == 0
+    ema_a, raw_a, step_a = _weights(a / "last.pt")
+    ema_b, raw_b, step_b = _weights(b / "last.pt")
+    assert step_a == step_b == 10
+    for k in raw_a:
+        assert torch.equal(raw_a[k], raw_b[k]), k
+        assert torch.equal(ema_a[k], ema_b[k]), k
+    # same run, but the resumed session may not change what the result depends on
+    assert main(args(demos, b, "--steps", "10", "--resume", "--lr", "0.01")) == 2
+    # an existing run is never overwritten without --resume
+    assert main(args(demos, a, "--steps", "10")) == 2
+
+
+@pytest.mark.parametrize("bad", [["--steps", "0"], ["--task", "nosuch"], ["--policy", "nosuch"],
+                                 ["--model.pred-horizon", "9"], ["--ship-dtype", "int8"]])
+def test_invalid_config_exits_2(demos, tmp_path, bad, capsys):
+    assert main(args(demos, tmp_path / "x", *bad)) == 2
+    assert "srdp_bench.train" in capsys.readouterr().err
+
+
+def test_demos_for_another_env_are_refused(tmp_path):
+    other = write_synthetic_demos(tmp_path / "o.h5", lengths=(20,), obs_dim=6, action_dim=18,
+                                  env_id="srdp_bench.tasks:InnerCavityFinishing-v1")
+    assert main(args(other, tmp_path / "run", "--steps", "2")) == 2
+
+
+def test_periodic_evaluation_goes_through_the_harness(demos, tmp_path, monkeypatch):
+    """--eval-every-epochs: the EMA policy is built for the harness's env and its rows are summarised."""
+    from types import SimpleNamespace
+
+    import gymnasium as gym
+    import numpy as np
+
+    runner = pytest.importorskip("srdp_bench.evaluation.runner")
+
+    class Env:
+        single_observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+        single_action_space = gym.spaces.Box(-1, 1, (18,), np.float32)
+        spec = SimpleNamespace(id="CoatingPolishing-v1")
+        cfg = {"version": "synthetic-0"}
+        unwrapped = property(lambda self: self)
+
+        def close(self):
+            pass
+
+    calls = []
+
+    def fake_evaluate(policy, task, seeds, *, env=None, prompting=True, progress=False, policy_name=None, **kw):
+        policy.reset(seeds[0])
+        act = policy.act(torch.zeros(1, 6))
+        calls.append((task, list(seeds), policy_name, tuple(act.shape)))
+        return [dict(task=task, policy=policy_name, status="ok", group=0, trial=i, seed=s, workflow=["a", "b"],
+                     success={"a": True, "b": i == 0}, transition={"b": True}, failures=[], prompt_reason={})
+                for i, s in enumerate(seeds)]
+
+    monkeypatch.setattr(runner, "make_task_env", lambda task, **kw: Env())
+    monkeypatch.setattr(runner, "evaluate_policy", fake_evaluate)
+    out = tmp_path / "run"
+    # 46 windows / batch 8 = 5 steps per epoch: evaluations after epochs 1 and 2
+    assert main(args(demos, out, "--steps", "10", "--eval-every-epochs", "1", "--eval-episodes", "2")) == 0
+    assert calls == [("coating", [9001, 9002], "dp", (1, 18))] * 2
+    evals = json.loads((out / "summary.json").read_text())["evals"]
+    assert [e["step"] for e in evals] == [5, 10]
+    assert evals[0]["scalars"]["success/a"] == 1.0 and evals[0]["scalars"]["workflow_success"] == 0.5
