@@ -62,17 +62,29 @@ class RunSpec:
 
     def manifest(self) -> dict:
         from srdp_bench import __version__
+        from srdp_bench.provenance import collect
 
         return {"schema": 1, "policy": self.policy, "checkpoint": self.checkpoint, "task": self.task,
                 "protocol": self.protocol.name, "protocol_version": self.protocol.version,
-                "protocol_file": str(self.protocol.path),
+                "protocol_file": _shown_path(self.protocol.path),
                 "workflow": list(self.workflow) if self.workflow else None, "prompting": self.prompting,
                 "max_episode_steps": self.max_episode_steps, "seeds": self.seeds_source,
-                "srdp_bench_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+                "srdp_bench_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "provenance": collect(argv=sys.argv, checkpoint=self.checkpoint)}
 
     def row_meta(self) -> dict:
         return {"policy": self.policy, "checkpoint": self.checkpoint, "protocol": self.protocol.name,
                 "protocol_version": self.protocol.version}
+
+
+def _shown_path(path) -> str:
+    """``path`` relative to the package's parent folder when it lies inside it (no machine paths in
+    run records), else as given."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        return str(Path(path).resolve().relative_to(root))
+    except ValueError:
+        return str(path)
 
 
 def check_manifest(run_dir: Path, manifest: dict) -> None:
