@@ -1,0 +1,655 @@
+"""Calibration CLI: ``python -m srdp_bench.calibrate --task coating|inner [options]``.
+
+Runs calibration passes in the env and fits the log-linear roughness law a policy may use:
+
+    log Ra = log C_s + alpha log(F/F_ref) + beta log(omega/omega_ref) + gamma log(v/v_ref)
+
+(shared exponents, one C_s per process stage) by least squares, then writes
+``srdp_bench/data/calibration/<task>.json`` atomically (see :mod:`srdp_bench.process_model` for the
+reader and ``docs/srdp-constraints.md`` for the method and the shipped results).
+
+A calibration pass is one episode of the scripted expert with fixed commands on the process
+stages (``make_expert(..., process_override={stage: (F, v, omega)})``): each process stage of the
+episode polishes its region with one grid point's commands. When the stage ends, the pass reads
+the achieved mean force and feed of the stage (``info["stage_signals"]``), the mean spindle speed
+over the stage's polishing steps (``info["spindle_rpm"]``) and the final Ra at the region's
+measurement points (``info["ra_points_<region>"]``). One observation = the mean of log Ra over the
+points of one stage of one episode. Every process stage sees every grid point (the stages of one
+episode get different points: slow feeds are paired with fast ones so an episode fits its time
+limit).
+
+Rules that keep an observation out of the fit (documented in the file, counted in the report):
+
+* planned out, before running: Preston dose ``F omega / v`` (N rpm s / m) below ``min_dose``.
+  Ra relaxes toward its equilibrium at a rate set by the removed depth, which grows with
+  ``F omega`` times the dwell (~ 1 / v); a pass with a low dose ends before Ra has reached
+  equilibrium, and its Ra still remembers the initial surface (biased high). The default threshold
+  comes from a pilot over a wide grid (docs/srdp-constraints.md);
+* after running: the stage did not end, ended by timeout, or ended under-covered.
+
+Every pass is stored in the file (commands, stage means, per-step medians, Ra, flags, residual), so
+``--refit`` re-fits it with other ``--regressors`` or a higher ``--min-dose`` without the env.
+
+``--check`` compares a fitted file with the nominal law in the task data file (the paper's
+values: C * stage_factor per stage, alpha, beta, gamma) and exits 1 when an exponent differs by
+more than ``--check-tol``. The nominal law is read only here, never by the fit or by a policy.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import itertools
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+
+from srdp_bench.process_model import CALIBRATION_FORMAT, CalibratedLaw, calibration_path  # noqa: E402
+
+# Seeds used elsewhere: the evaluation protocol (5001-5024), demonstrations (20001-23018) and the
+# tests' small seeds. Calibration episodes must not reuse them.
+RESERVED_SEEDS = ((0, 9999), (20001, 23018))
+# Per-task default grid (N, rpm, m/s) and Preston-dose threshold (N rpm s / m). Feeds stay above the
+# speed at which the expert's path (its loops over the region) overruns the stage time limit.
+# The thresholds come from pilots over wide grids (docs/srdp-constraints.md): below them the final Ra
+# still remembers the initial surface. The inner task's is higher: on its boss the outer measurement
+# points are swept by one raster line, the coating's hole bands by two loops of the path.
+DEFAULT_GRIDS = {
+    "coating": dict(forces=(8.0, 14.0, 24.0), rpms=(2000.0, 3000.0, 4500.0), feeds=(0.016, 0.024, 0.036),
+                    min_dose=8.0e5),
+    "inner": dict(forces=(8.0, 14.0, 24.0), rpms=(3000.0, 4200.0, 5600.0), feeds=(0.012, 0.02, 0.032),
+                  min_dose=1.2e6),
+}
+TASKS = tuple(DEFAULT_GRIDS)
+
+
+def _overlaps_reserved(first: int, last: int) -> list[tuple[int, int]]:
+    return [(a, b) for a, b in RESERVED_SEEDS if first <= b and last >= a]
+
+
+@dataclass
+class CalibrateConfig:
+    """Calibration passes and the fit (``python -m srdp_bench.calibrate --help``)."""
+
+    task: Literal["coating", "inner"] = "coating"
+    """Task to calibrate."""
+    forces: tuple[float, ...] | None = None
+    """Commanded normal forces (N); default: the task's grid (see DEFAULT_GRIDS)."""
+    rpms: tuple[float, ...] | None = None
+    """Commanded spindle speeds (rpm); default: the task's grid."""
+    feeds: tuple[float, ...] | None = None
+    """Commanded feeds (m/s); default: the task's grid."""
+    min_dose: float | None = None
+    """Grid points with F*omega/v below this (N rpm s/m) are not run (not relaxed); default: the task's."""
+    repeats: int = 1
+    """Passes per grid point and stage (each on its own seed)."""
+    seed: int = 30001
+    """Seed of the first episode; episode i uses seed + i (must avoid the reserved seed ranges)."""
+    regressors: Literal["achieved", "median", "commanded"] = "achieved"
+    """Fit on the stage's achieved means (``stage_signals`` mean_force / mean_feed and the mean
+    spindle speed), on the medians of the per-step force and feed over its polishing steps (robust
+    to the near-zero-feed steps of turns), or on the commands."""
+    out: Path | None = None
+    """Calibration file to write (or to check); default srdp_bench/data/calibration/<task>.json."""
+    check: bool = False
+    """Do not run: compare the file at --out with the task file's nominal law and print the differences."""
+    refit: bool = False
+    """Do not run: re-fit the passes stored in --out (with --regressors and --min-dose) and rewrite it."""
+    check_tol: float = 0.05
+    """--check fails (exit 1) when an exponent differs from the nominal by more than this."""
+    max_episodes: int | None = None
+    """Run only the first N episodes of the plan (smoke runs; the file then says so)."""
+    threads: int = 1
+    """torch threads for the env (the env step is small tensor ops; one thread shares a machine best)."""
+    quiet: bool = False
+
+    def __post_init__(self):
+        if self.task not in DEFAULT_GRIDS:
+            raise ValueError(f"unknown task {self.task!r}; valid: {', '.join(TASKS)}")
+        grid = DEFAULT_GRIDS[self.task]
+        self.forces = tuple(float(x) for x in (grid["forces"] if self.forces is None else self.forces))
+        self.rpms = tuple(float(x) for x in (grid["rpms"] if self.rpms is None else self.rpms))
+        self.feeds = tuple(float(x) for x in (grid["feeds"] if self.feeds is None else self.feeds))
+        self.min_dose = float(grid["min_dose"] if self.min_dose is None else self.min_dose)
+        self.out = calibration_path(self.task) if self.out is None else Path(self.out)
+        for name in ("forces", "rpms", "feeds"):
+            vals = getattr(self, name)
+            if not vals or any(not (math.isfinite(x) and x > 0) for x in vals):
+                raise ValueError(f"--{name} must be positive finite numbers, got {vals}")
+            if len(set(vals)) < 2:
+                raise ValueError(f"--{name} needs at least two distinct levels to identify its exponent, got {vals}")
+        if self.min_dose < 0:
+            raise ValueError(f"--min-dose must be >= 0, got {self.min_dose}")
+        if self.repeats < 1:
+            raise ValueError(f"--repeats must be >= 1, got {self.repeats}")
+        if self.max_episodes is not None and self.max_episodes < 1:
+            raise ValueError(f"--max-episodes must be >= 1, got {self.max_episodes}")
+        if self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        if not self.check_tol > 0:
+            raise ValueError(f"--check-tol must be positive, got {self.check_tol}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.check and self.refit:
+            raise ValueError("--check and --refit exclude each other")
+        if not (self.check or self.refit):
+            if not self.grid():
+                raise ValueError(f"no grid point has dose F*omega/v >= --min-dose {self.min_dose:g}")
+            last = self.seed + self.num_episodes() - 1
+            clash = _overlaps_reserved(self.seed, last)
+            if clash:
+                raise ValueError(f"episode seeds {self.seed}..{last} overlap reserved seed ranges {clash} "
+                                 "(protocol, demonstration and test seeds); pick another --seed, e.g. 30001")
+
+    # ------------------------------------------------------------------ the plan
+    def full_grid(self) -> list[tuple[float, float, float]]:
+        """Every (F, v, omega) of the Cartesian grid (the expert override's order)."""
+        return [(F, v, w) for F, w, v in itertools.product(self.forces, self.rpms, self.feeds)]
+
+    def grid(self) -> list[tuple[float, float, float]]:
+        """The grid points that are run: those with dose F omega / v >= min_dose."""
+        return [p for p in self.full_grid() if dose(*p) >= self.min_dose]
+
+    def num_episodes(self) -> int:
+        n = len(self.grid()) * self.repeats
+        return n if self.max_episodes is None else min(n, self.max_episodes)
+
+
+def dose(F: float, v: float, omega: float) -> float:
+    """Preston dose index F omega / v (N rpm s / m): removal per unit path length, up to a constant."""
+    return F * omega / v
+
+
+def episode_plan(points: Sequence[tuple[float, float, float]], stages: Sequence[str], repeats: int = 1
+                 ) -> list[dict[str, tuple[float, float, float]]]:
+    """Overrides per episode such that every stage sees every point ``repeats`` times. Points are
+    ordered by feed; even-numbered stages walk the order forward, odd ones backward, so a slow pass
+    in one stage shares its episode with a fast pass in the next."""
+    order = sorted(points, key=lambda p: (p[1], p[0], p[2]))
+    plan = []
+    for _ in range(repeats):
+        for e in range(len(order)):
+            plan.append({st: order[e] if j % 2 == 0 else order[len(order) - 1 - e] for j, st in enumerate(stages)})
+    return plan
+
+
+# ----------------------------------------------------------------------------- the fit
+@dataclass
+class LawFit:
+    """Least-squares fit of the log-linear law. ``stderr`` are the classical OLS standard errors;
+    ``stderr_cluster`` the cluster-robust (CR1) ones with episodes as clusters (the stages of one
+    episode share its perturbed law), present when there are more clusters than parameters."""
+
+    alpha: float
+    beta: float
+    gamma: float
+    log_C: dict[str, float]
+    stderr: dict[str, float]
+    stderr_cluster: dict[str, float]
+    residuals: list[float]
+    r2: float
+    residual_std: float
+    n: int
+    dof: int
+
+    def params(self) -> dict[str, float]:
+        return dict(alpha=self.alpha, beta=self.beta, gamma=self.gamma, **{f"log_C[{k}]": v for k, v in self.log_C.items()})
+
+
+def fit_log_linear(stage: Sequence[str], F, omega, v, log_ra, refs: tuple[float, float, float],
+                   stages: Sequence[str] | None = None, clusters: Sequence | None = None) -> LawFit:
+    """Fit ``log_ra = log C_stage + alpha log(F/F_ref) + beta log(omega/omega_ref) + gamma log(v/v_ref)``.
+
+    ``stage`` names each observation's stage (``stages`` fixes the coefficient order; default: order
+    of appearance); F (N), omega (rpm), v (m/s), log_ra (natural log of um) are 1-D of one length.
+    Raises ValueError on a rank-deficient design (e.g. one level of a variable) or no residual dof.
+    """
+    stage = [str(s) for s in stage]
+    stages = list(dict.fromkeys(stage)) if stages is None else [str(s) for s in stages]
+    unknown = sorted(set(stage) - set(stages))
+    if unknown:
+        raise ValueError(f"observations of stages {unknown} not in {stages}")
+    F, omega, v, y = (np.asarray(a, dtype=float).reshape(-1) for a in (F, omega, v, log_ra))
+    n = len(stage)
+    if not (len(F) == len(omega) == len(v) == len(y) == n):
+        raise ValueError("stage, F, omega, v and log_ra must have one length")
+    if not (np.all(F > 0) and np.all(omega > 0) and np.all(v > 0) and np.all(np.isfinite(y))):
+        raise ValueError("F, omega, v must be positive and log_ra finite")
+    S = len(stages)
+    X = np.zeros((n, S + 3))
+    idx = np.array([stages.index(s) for s in stage])
+    X[np.arange(n), idx] = 1.0
+    X[:, S] = np.log(F / refs[0])
+    X[:, S + 1] = np.log(omega / refs[1])
+    X[:, S + 2] = np.log(v / refs[2])
+    p = S + 3
+    if np.linalg.matrix_rank(X) < p:
+        raise ValueError(f"rank-deficient design ({n} observations, {p} parameters): every stage needs "
+                         "observations and F, omega and v need at least two levels that are not collinear")
+    if n <= p:
+        raise ValueError(f"{n} observations cannot fit {p} parameters with residual degrees of freedom")
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    resid = y - X @ coef
+    rss = float(resid @ resid)
+    dof = n - p
+    s2 = rss / dof
+    XtX_inv = np.linalg.inv(X.T @ X)
+    se = np.sqrt(np.diag(XtX_inv) * s2)
+    names = [f"log_C[{s}]" for s in stages] + ["alpha", "beta", "gamma"]
+    se_cl: dict[str, float] = {}
+    if clusters is not None:
+        groups = list(dict.fromkeys(clusters))
+        G = len(groups)
+        if G > p:
+            meat = np.zeros((p, p))
+            cl = np.asarray(list(clusters), dtype=object)
+            for g in groups:
+                m = cl == g
+                sg = X[m].T @ resid[m]
+                meat += np.outer(sg, sg)
+            corr = G / (G - 1) * (n - 1) / (n - p)
+            cov = XtX_inv @ meat @ XtX_inv * corr
+            se_cl = dict(zip(names, np.sqrt(np.clip(np.diag(cov), 0, None)).tolist()))
+    tss = float(((y - y.mean()) ** 2).sum())
+    return LawFit(alpha=float(coef[S]), beta=float(coef[S + 1]), gamma=float(coef[S + 2]),
+                  log_C={s: float(coef[i]) for i, s in enumerate(stages)}, stderr=dict(zip(names, se.tolist())),
+                  stderr_cluster=se_cl, residuals=resid.tolist(), r2=1.0 - rss / tss if tss > 0 else float("nan"),
+                  residual_std=math.sqrt(s2), n=n, dof=dof)
+
+
+# ----------------------------------------------------------------------------- the passes
+@dataclass
+class PassRecord:
+    """One process stage of one calibration episode (units N, m/s, rpm, um, s)."""
+
+    episode: int
+    seed: int
+    stage: str
+    F_cmd: float
+    v_cmd: float
+    omega_cmd: float
+    F: float = float("nan")          # achieved mean normal force while engaged (stage signal)
+    v: float = float("nan")          # achieved mean feed while polishing (stage signal)
+    F_med: float = float("nan")      # median of the per-step force over the stage's polishing steps
+    v_med: float = float("nan")      # median of the per-step feed over those steps
+    omega: float = float("nan")      # mean spindle speed over the stage's polishing steps
+    log_ra: float = float("nan")     # mean over measurement points of log Ra at the stage's end
+    log_ra_std: float = float("nan")  # std over the points
+    ra_initial: float = float("nan")  # mean Ra at the points at reset (diagnostic)
+    n_points: int = 0
+    coverage: float = float("nan")
+    duration: float = 0.0            # s the stage was current
+    done: bool = False
+    flags: list[str] = field(default_factory=list)
+    included: bool = False
+    reason: str = ""                 # why it is out of the fit ("" when included)
+
+
+def _judge(rec: PassRecord, min_dose: float = 0.0) -> None:
+    if not rec.done:
+        rec.reason = "stage did not end within the episode"
+    elif "timeout" in rec.flags:
+        rec.reason = "stage ended by timeout"
+    elif "under_covered" in rec.flags:
+        rec.reason = "stage ended under-covered"
+    elif not (rec.F > 0 and rec.v > 0 and rec.omega > 0 and rec.F_med > 0 and rec.v_med > 0
+              and math.isfinite(rec.log_ra)):
+        rec.reason = "no polishing measured"
+    elif dose(rec.F_cmd, rec.v_cmd, rec.omega_cmd) < min_dose:
+        rec.reason = f"dose below min_dose {min_dose:g}"
+    else:
+        rec.reason = ""
+    rec.included = rec.reason == ""
+
+
+def run_passes(cfg: CalibrateConfig, log=print) -> tuple[list[PassRecord], dict]:
+    """Run the planned episodes; returns the per-stage records and env facts (version, refs, stages)."""
+    import gymnasium as gym
+    import torch
+
+    import srdp_bench.tasks  # noqa: F401  (registers the envs)
+    from srdp_bench.tasks import TASK_ENV_IDS, make_expert
+
+    torch.set_num_threads(cfg.threads)
+    env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none")
+    u = env.unwrapped
+    proc = [st for st in u.cfg.stages if st.kind in ("polish", "chamfer")]
+    names = [st.name for st in proc]
+    plan = episode_plan(cfg.grid(), names, cfg.repeats)[: cfg.num_episodes()]
+    raw_names, flag_names = list(u.raw_names), list(u.tracker.flag_names)
+    records: list[PassRecord] = []
+    try:
+        for e, overrides in enumerate(plan):
+            seed = cfg.seed + e
+            t0 = time.perf_counter()
+            obs, info = env.reset(seed=seed)
+            expert = make_expert(u, seed=seed, process_override=overrides)
+            recs = {st.name: PassRecord(episode=e, seed=seed, stage=st.name, F_cmd=overrides[st.name][0],
+                                        v_cmd=overrides[st.name][1], omega_cmd=overrides[st.name][2]) for st in proc}
+            ra0 = {st.name: info[f"ra_points_{st['region']}"][0].double() for st in proc}
+            rpm_sum = {n: 0.0 for n in names}
+            rpm_n = {n: 0 for n in names}
+            f_steps = {n: [] for n in names}
+            v_steps = {n: [] for n in names}
+            steps = 0
+            while True:
+                obs, _, term, trunc, info = env.step(expert.act(obs, info))
+                steps += 1
+                cur = int(info["stage"][0])
+                for st in proc:
+                    rec = recs[st.name]
+                    if rec.done:
+                        continue
+                    if cur == st.index:
+                        rec.duration += u.cfg.dt
+                        if bool(info["activity"][0, st.index]):
+                            rpm_sum[st.name] += float(info["spindle_rpm"][0])
+                            rpm_n[st.name] += 1
+                            f_steps[st.name].append(float(info["force"][0]))
+                            v_steps[st.name].append(float(info["feed"][0]))
+                    if bool(info["stage_done"][0, st.index]):
+                        rec.done = True
+                        sig = dict(zip(raw_names, info["stage_signals"][0, st.index].tolist()))
+                        rec.flags = [f for f, on in zip(flag_names, info["stage_flags"][0, st.index].tolist()) if on]
+                        ra = info[f"ra_points_{st['region']}"][0].double()
+                        rec.F, rec.v = float(sig["mean_force"]), float(sig["mean_feed"])
+                        rec.coverage = float(sig["coverage"])
+                        rec.omega = rpm_sum[st.name] / rpm_n[st.name] if rpm_n[st.name] else float("nan")
+                        if f_steps[st.name]:
+                            rec.F_med = float(np.median(f_steps[st.name]))
+                            rec.v_med = float(np.median(v_steps[st.name]))
+                        lr = torch.log(ra.clamp(min=1e-9))
+                        rec.log_ra, rec.log_ra_std = float(lr.mean()), float(lr.std()) if len(lr) > 1 else 0.0
+                        rec.ra_initial, rec.n_points = float(ra0[st.name].mean()), int(len(ra))
+                if all(r.done for r in recs.values()) or bool(term.any()) or bool(trunc.any()):
+                    break
+            for rec in recs.values():
+                _judge(rec, cfg.min_dose)
+                records.append(rec)
+            if not cfg.quiet:
+                parts = [f"{r.stage}: cmd F={r.F_cmd:g} v={r.v_cmd:g} w={r.omega_cmd:g} -> F={r.F:.2f} v={r.v:.4f} "
+                         f"w={r.omega:.0f} Ra={math.exp(r.log_ra) if math.isfinite(r.log_ra) else float('nan'):.3f}"
+                         + ("" if r.included else f" [out: {r.reason}]") for r in recs.values()]
+                log(f"[{e + 1}/{len(plan)}] seed {seed} {steps} steps {time.perf_counter() - t0:.1f} s | "
+                    + " | ".join(parts), flush=True)
+        facts = dict(env_id=TASK_ENV_IDS[cfg.task], task_version=str(u.cfg.version), stages=names,
+                     refs=(float(u.law.F_ref), float(u.law.omega_ref), float(u.law.v_ref)),
+                     max_episode_steps=int(u.cfg.max_episode_steps))
+    finally:
+        env.close()
+    return records, facts
+
+
+def fit_records(records: Sequence[PassRecord], stages: Sequence[str], refs, regressors: str = "achieved") -> LawFit:
+    """Fit the included records (``regressors``: achieved means, per-step medians or the commands)."""
+    use = [r for r in records if r.included]
+    if regressors == "achieved":
+        F, w, v = [r.F for r in use], [r.omega for r in use], [r.v for r in use]
+    elif regressors == "median":
+        F, w, v = [r.F_med for r in use], [r.omega for r in use], [r.v_med for r in use]
+    else:
+        F, w, v = [r.F_cmd for r in use], [r.omega_cmd for r in use], [r.v_cmd for r in use]
+    return fit_log_linear([r.stage for r in use], F, w, v, [r.log_ra for r in use], refs, stages=stages,
+                          clusters=[r.episode for r in use])
+
+
+# ----------------------------------------------------------------------------- the file
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def build_document(cfg: CalibrateConfig, records: Sequence[PassRecord], facts: dict, fit: LawFit,
+                   wall_s: float, argv: Sequence[str] | None = None) -> dict:
+    """The calibration file's JSON content (format ``CALIBRATION_FORMAT``)."""
+    from srdp_bench import __version__
+
+    F_ref, omega_ref, v_ref = facts["refs"]
+    planned_out = [p for p in cfg.full_grid() if dose(*p) < cfg.min_dose]
+    included = [r for r in records if r.included]
+    resid = iter(fit.residuals)
+    rows = []
+    for r in records:
+        d = asdict(r)
+        d["residual"] = next(resid) if r.included else None
+        rows.append(d)
+    return {
+        "format": CALIBRATION_FORMAT,
+        "task": cfg.task,
+        "env_id": facts["env_id"],
+        "task_version": facts["task_version"],
+        "law": {
+            "form": "log Ra = log C_s + alpha log(F/F_ref) + beta log(omega/omega_ref) + gamma log(v/v_ref)",
+            "units": {"Ra": "um", "F": "N", "omega": "rpm", "v": "m/s", "log": "natural"},
+            "alpha": fit.alpha, "beta": fit.beta, "gamma": fit.gamma,
+            "log_C": fit.log_C, "C": {k: math.exp(v) for k, v in fit.log_C.items()},
+            "F_ref": F_ref, "omega_ref": omega_ref, "v_ref": v_ref,
+        },
+        "fit": {
+            "method": "ordinary least squares (numpy.linalg.lstsq), shared exponents, one log C_s per stage",
+            "regressors": cfg.regressors,
+            "observation": "mean of log Ra over the region's measurement points at the stage's end",
+            "n": fit.n, "dof": fit.dof, "r2": fit.r2, "residual_std": fit.residual_std,
+            "stderr": fit.stderr, "stderr_cluster_by_episode": fit.stderr_cluster,
+        },
+        "grid": {"forces": list(cfg.forces), "rpms": list(cfg.rpms), "feeds": list(cfg.feeds),
+                 "repeats": cfg.repeats, "order": "(F, v, omega)"},
+        "exclusion": {
+            "min_dose": cfg.min_dose,
+            "rule": "planned out: F*omega/v < min_dose (not relaxed to equilibrium); after the pass: stage not "
+                    "ended, ended by timeout, or under-covered",
+            "planned_out": [list(p) for p in planned_out],
+            "excluded_after_run": sum(1 for r in records if not r.included),
+            "included": len(included),
+        },
+        "seeds": [cfg.seed, cfg.seed + len({r.episode for r in records}) - 1] if records else [],
+        "passes": rows,
+        "provenance": {
+            "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "package_version": __version__,
+            "git_commit": _git_commit(),
+            "command": "python -m srdp_bench.calibrate " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "wall_s": round(wall_s, 1),
+            "episodes": len({r.episode for r in records}),
+            "partial_plan": cfg.max_episodes is not None,
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "libraries": _library_versions(),
+        },
+    }
+
+
+def _library_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("torch", "mani-skill", "sapien", "gymnasium"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def write_atomic(path: Path, doc: dict) -> None:
+    """Write JSON to ``path`` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)     # mkstemp makes 0600; the file ships, so use the usual mode
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=1, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# ----------------------------------------------------------------------------- reports
+def format_fit(fit: LawFit, wall_s: float | None = None) -> str:
+    lines = [f"fit: n={fit.n} dof={fit.dof} R^2={fit.r2:.4f} residual std={fit.residual_std:.4f} (log Ra)"]
+    for k, val in fit.params().items():
+        se, sc = fit.stderr.get(k, float("nan")), fit.stderr_cluster.get(k, float("nan"))
+        extra = f" exp={math.exp(val):.4f}" if k.startswith("log_C") else ""
+        lines.append(f"  {k:40s} {val:+.4f}  se {se:.4f}  se(cluster) {sc:.4f}{extra}")
+    if wall_s is not None:
+        lines.append(f"wall time {wall_s:.1f} s")
+    return "\n".join(lines)
+
+
+def nominal_law(task: str) -> dict[str, float]:
+    """The task file's nominal law (the paper's values): alpha, beta, gamma, log_C[<stage>]."""
+    from srdp_bench.tasks.task_config import load_task_config
+
+    cfg = load_task_config(task)
+    pr = cfg["process"]
+    out = dict(alpha=float(pr["alpha"]), beta=float(pr["beta"]), gamma=float(pr["gamma"]))
+    for st in cfg.stages:
+        if st.kind in ("polish", "chamfer"):
+            out[f"log_C[{st.name}]"] = math.log(float(pr["C"]) * float(st["stage_factor"]))
+    return out
+
+
+def check_file(path: Path, task: str, tol: float) -> tuple[str, bool]:
+    """(report, ok): fitted vs nominal per parameter; ok when every exponent is within ``tol``."""
+    law = CalibratedLaw.from_file(path, task=task)
+    nom = nominal_law(task)
+    fitted = dict(alpha=law.alpha, beta=law.beta, gamma=law.gamma, **{f"log_C[{k}]": v for k, v in law.log_C.items()})
+    lines = [f"{path} (task data {law.task_version}, R^2 {law.r2:.4f}, residual std {law.residual_std:.4f}) "
+             "vs the nominal law of the task file:",
+             f"  {'parameter':40s} {'fitted':>9s} {'nominal':>9s} {'diff':>9s} {'diff/se':>8s}"]
+    ok = True
+    for k in nom:
+        if k not in fitted:
+            lines.append(f"  {k:40s} missing from the file")
+            ok = False
+            continue
+        d = fitted[k] - nom[k]
+        se = law.stderr.get(k, float("nan"))
+        flag = ""
+        if k in ("alpha", "beta", "gamma") and abs(d) > tol:
+            ok, flag = False, f"  > tol {tol:g}"
+        lines.append(f"  {k:40s} {fitted[k]:+9.4f} {nom[k]:+9.4f} {d:+9.4f} {d / se if se > 0 else float('nan'):+8.2f}{flag}")
+    lines.append("  C_s (exp of log_C): " + ", ".join(f"{k} {law.C(k):.4f} (nominal {math.exp(nom[f'log_C[{k}]']):.4f})"
+                                                    for k in law.log_C))
+    lines.append("exponents within tolerance" if ok else "exponents OUT of tolerance")
+    return "\n".join(lines), ok
+
+
+def refit_file(cfg: CalibrateConfig, argv: Sequence[str] | None = None, log=print) -> dict:
+    """Re-fit the passes stored in ``cfg.out`` with ``cfg.regressors`` and ``cfg.min_dose`` (no env)
+    and rewrite the file; grid, seeds and the original provenance are kept."""
+    law = CalibratedLaw.from_file(cfg.out, task=cfg.task)   # validates format and task
+    doc = json.loads(Path(cfg.out).read_text())
+    known = set(PassRecord.__dataclass_fields__)
+    records = [PassRecord(**{k: v for k, v in row.items() if k in known}) for row in doc["passes"]]
+    for r in records:
+        _judge(r, cfg.min_dose)
+    stages = list(law.log_C)
+    fit = fit_records(records, stages, (law.F_ref, law.omega_ref, law.v_ref), cfg.regressors)
+    resid = iter(fit.residuals)
+    doc["passes"] = [dict(asdict(r), residual=next(resid) if r.included else None) for r in records]
+    doc["law"].update(alpha=fit.alpha, beta=fit.beta, gamma=fit.gamma, log_C=fit.log_C,
+                      C={k: math.exp(v) for k, v in fit.log_C.items()})
+    doc["fit"].update(regressors=cfg.regressors, n=fit.n, dof=fit.dof, r2=fit.r2, residual_std=fit.residual_std,
+                      stderr=fit.stderr, stderr_cluster_by_episode=fit.stderr_cluster)
+    doc["exclusion"].update(min_dose=cfg.min_dose, included=fit.n,
+                            excluded_after_run=sum(1 for r in records if not r.included))
+    doc["provenance"]["refit"] = {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "command": "python -m srdp_bench.calibrate " + " ".join(argv if argv is not None else sys.argv[1:])}
+    write_atomic(cfg.out, doc)
+    if not cfg.quiet:
+        log(format_fit(fit))
+        log(f"rewrote {cfg.out}")
+    return doc
+
+
+# ----------------------------------------------------------------------------- CLI
+def calibrate(cfg: CalibrateConfig, argv: Sequence[str] | None = None, log=print) -> dict:
+    """Run the passes, fit, write the file; returns the document."""
+    t0 = time.perf_counter()
+    if not cfg.quiet:
+        n_planned_out = len(cfg.full_grid()) - len(cfg.grid())
+        log(f"calibrating {cfg.task}: {len(cfg.grid())} grid points x {cfg.repeats} "
+            f"({n_planned_out} planned out by min_dose {cfg.min_dose:g}), {cfg.num_episodes()} episodes, "
+            f"seeds {cfg.seed}..{cfg.seed + cfg.num_episodes() - 1}", flush=True)
+    records, facts = run_passes(cfg, log=log)
+    fit = fit_records(records, facts["stages"], facts["refs"], cfg.regressors)
+    wall = time.perf_counter() - t0
+    doc = build_document(cfg, records, facts, fit, wall, argv)
+    write_atomic(cfg.out, doc)
+    if not cfg.quiet:
+        out_n = sum(1 for r in records if not r.included)
+        log(f"{len(records)} passes, {out_n} excluded after the run")
+        for r in records:
+            if not r.included:
+                log(f"  excluded: episode {r.episode} {r.stage} cmd ({r.F_cmd:g}, {r.v_cmd:g}, {r.omega_cmd:g}): {r.reason}")
+        log(format_fit(fit, wall))
+        log(f"wrote {cfg.out}")
+    return doc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import tyro
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        cfg = tyro.cli(CalibrateConfig, args=argv, prog="python -m srdp_bench.calibrate",
+                       description="Calibration passes in the env and the least-squares fit of the roughness law.")
+    except ValueError as e:
+        print(f"srdp_bench.calibrate: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help (0) or a bad flag / failed validation (2, message printed by tyro)
+        return int(e.code or 0)
+    if cfg.refit:
+        try:
+            refit_file(cfg, argv)
+        except (ValueError, KeyError, TypeError) as e:
+            print(f"srdp_bench.calibrate: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if cfg.check:
+        try:
+            report, ok = check_file(cfg.out, cfg.task, cfg.check_tol)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"srdp_bench.calibrate: {e}", file=sys.stderr)
+            return 2
+        print(report)
+        return 0 if ok else 1
+    try:
+        calibrate(cfg, argv)
+    except ValueError as e:   # too few usable passes for the fit: nothing is written
+        print(f"srdp_bench.calibrate: {e}; no file written", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Constraint energies and the gradient guidance step (srdp_bench.srdp.constraints)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from srdp_bench.process_model import CalibratedLaw, ProcessModel
+from srdp_bench.srdp.constraints import (ActionLayout, ConstraintConfig, constraint_energies, grad_to_normalised,
+                                         guidance_step, predicted_log_ra)
+from srdp_bench.tasks.task_config import load_task_config
+
+LAY = ActionLayout()
+
+
+class Affine:
+    """A min-max normaliser over the 18-dim action (the same map as the diffusion core's)."""
+
+    def __init__(self):
+        self.low = torch.zeros(18, dtype=torch.float64)
+        self.high = torch.ones(18, dtype=torch.float64)
+        self.high[LAY.force], self.high[LAY.feed] = 30.0, 0.07
+
+    def normalize(self, x):
+        return 2 * (x - self.low) / (self.high - self.low) - 1
+
+    def unnormalize(self, y):
+        return (y + 1) * 0.5 * (self.high - self.low) + self.low
+
+
+@pytest.fixture(scope="module")
+def table():
+    cfg = load_task_config("coating")
+    law = CalibratedLaw(task="coating", task_version=cfg.version, alpha=-0.16, beta=-0.28, gamma=0.33,
+                        log_C={"square_hole_polishing": 0.0, "circular_hole_polishing": 0.06},
+                        F_ref=10.0, omega_ref=2000.0, v_ref=0.04, residual_std=0.05)
+    return ProcessModel.load("coating", law).table(dtype=torch.float64)
+
+
+def _sample(seed, B=32, H=16, lo=-0.9, hi=0.9):
+    g = torch.Generator().manual_seed(seed)
+    return lo + (hi - lo) * torch.rand(B, H, 18, generator=g, dtype=torch.float64)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), stage=st.sampled_from([1, 2]))
+def test_guidance_lowers_E_R_on_random_samples(table, seed, stage):
+    cfg = ConstraintConfig(gamma_R=0.02, gamma_P=0.0)
+    norm = Affine()
+    x = _sample(seed)
+    B = x.shape[0]
+    idx = torch.full((B,), stage)
+    before = constraint_energies(*_fv(norm, x), idx, table, cfg).E_R
+    x2, info = guidance_step(x, norm, idx, table, cfg)
+    after = constraint_energies(*_fv(norm, x2), idx, table, cfg).E_R
+    torch.testing.assert_close(info.energies.E_R, before)
+    assert bool((after < before).all()), (before - after).min()
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_repeated_guidance_drives_E_R_down_with_the_paper_priority(table, seed):
+    cfg = ConstraintConfig()          # gamma_R > gamma_P, both on
+    norm = Affine()
+    x = _sample(seed, lo=-0.6, hi=0.9)
+    idx = torch.full((x.shape[0],), 1)
+    prev = torch.tensor([[12.0, 0.04]] * x.shape[0], dtype=torch.float64)
+    e0 = constraint_energies(*_fv(norm, x), idx, table, cfg, prev).E_R.sum()
+    for _ in range(30):
+        x, _ = guidance_step(x, norm, idx, table, cfg, prev)
+    e1 = constraint_energies(*_fv(norm, x), idx, table, cfg, prev).E_R.sum()
+    assert float(e1) < 0.5 * float(e0)
+
+
+def test_feasibility_guidance_lowers_E_P(table):
+    cfg = ConstraintConfig(use_roughness=False, gamma_R=0.2, gamma_P=0.1)
+    norm = Affine()
+    x = _sample(4, lo=-1.5, hi=1.5)                       # many samples out of the bands, big jumps
+    idx = torch.full((x.shape[0],), 2)
+    prev = torch.tensor([[10.0, 0.03]] * x.shape[0], dtype=torch.float64)
+    before = constraint_energies(*_fv(norm, x), idx, table, cfg, prev).E_P
+    x2, _ = guidance_step(x, norm, idx, table, cfg, prev)
+    after = constraint_energies(*_fv(norm, x2), idx, table, cfg, prev).E_P
+    assert bool((after <= before).all()) and float(after.sum()) < float(before.sum())
+
+
+def _fv(norm, x):
+    phys = norm.unnormalize(x)
+    return phys[..., LAY.force], phys[..., LAY.feed]
+
+
+def test_guidance_touches_only_force_and_feed_of_process_stages(table):
+    cfg = ConstraintConfig()
+    norm = Affine()
+    x = _sample(1, B=3)
+    idx = torch.tensor([0, 1, 3])                         # stabilisation, square polishing, vacuum grasping
+    x2, _ = guidance_step(x, norm, idx, table, cfg)
+    others = [i for i in range(18) if i not in (LAY.force, LAY.feed)]
+    assert torch.equal(x2[..., others], x[..., others])
+    assert torch.equal(x2[0], x[0]) and torch.equal(x2[2], x[2])
+    assert not torch.equal(x2[1], x[1])
+
+
+def test_guidance_runs_under_no_grad_and_clamps_its_step(table):
+    cfg = ConstraintConfig(gamma_R=100.0, gamma_P=1.0, max_guidance_step=0.05)
+    norm = Affine()
+    x = _sample(2)
+    with torch.no_grad():
+        x2, info = guidance_step(x, norm, torch.full((x.shape[0],), 1), table, cfg)
+    assert not x2.requires_grad
+    assert info.max_change <= 0.05 + 1e-12
+    assert float((x2 - x).abs().max()) <= 0.05 + 1e-12
+
+
+def test_autograd_through_the_normaliser_matches_the_explicit_chain_rule(table):
+    cfg = ConstraintConfig(gamma_R=1.0, gamma_P=0.0, max_guidance_step=None)
+    norm = Affine()
+    x = _sample(3, B=4)
+    idx = torch.full((4,), 1)
+    x2, _ = guidance_step(x, norm, idx, table, cfg)
+    F, v = (t.detach().requires_grad_(True) for t in _fv(norm, x))
+    E = constraint_energies(F, v, idx, table, cfg).E_R.sum()
+    gF, gv = torch.autograd.grad(E, (F, v))
+    expect_F = -grad_to_normalised(gF, norm.low[LAY.force], norm.high[LAY.force])
+    expect_v = -grad_to_normalised(gv, norm.low[LAY.feed], norm.high[LAY.feed])
+    torch.testing.assert_close(x2[..., LAY.force] - x[..., LAY.force], expect_F)
+    torch.testing.assert_close(x2[..., LAY.feed] - x[..., LAY.feed], expect_v)
+
+
+def test_energies_by_hand(table):
+    cfg = ConstraintConfig(horizon=3, weights=(1.0, 2.0, 0.0))
+    stage = torch.tensor([1])
+    # on target: F = 10 N, v on the calibrated iso-curve at the 2000 rpm preset (C_bar = 1, target 1 um)
+    F = torch.tensor([[10.0, 10.0, 10.0]], dtype=torch.float64)
+    v = torch.full((1, 3), 0.04, dtype=torch.float64)
+    en = constraint_energies(F, v, stage, table, cfg)
+    assert float(en.E_R) == pytest.approx(0.0, abs=1e-12)
+    assert float(en.E_P) == 0.0
+    # feed doubled on step 2: error gamma log 2 weighted 2; step 3 weight 0
+    v2 = torch.tensor([[0.04, 0.08, 0.08]], dtype=torch.float64)
+    en = constraint_energies(F, v2, stage, table, cfg)
+    assert float(en.E_R) == pytest.approx(2 * (0.33 * math.log(2)) ** 2)
+    # bounds: v = 0.08 > 0.06 on two steps, scaled by the feed band width 0.052
+    assert float(en.E_B) == pytest.approx(2 * (0.02 / 0.052) ** 2)
+    # rate: |0.08 - 0.04| = 0.04 > 0.02 on step 2; no previous step given -> step 1 unlinked
+    assert float(en.E_D) == pytest.approx((0.02 / 0.052) ** 2)
+    prev = torch.tensor([[4.0, 0.04]], dtype=torch.float64)   # 6 N below step 1 (limit 3 N)
+    en = constraint_energies(F, v2, stage, table, cfg, prev)
+    assert float(en.E_D) == pytest.approx((0.02 / 0.052) ** 2 + (3.0 / 21.0) ** 2)
+
+
+def test_energies_vanish_for_non_process_stages_and_disabled_terms(table):
+    F = torch.full((2, 16), 50.0, dtype=torch.float64)
+    v = torch.full((2, 16), 0.2, dtype=torch.float64)
+    en = constraint_energies(F, v, torch.tensor([0, 4]), table, ConstraintConfig())
+    assert float(en.E_R.abs().sum() + en.E_P.abs().sum()) == 0.0
+    en = constraint_energies(F, v, torch.tensor([1, 2]), table, ConstraintConfig(use_roughness=False))
+    assert float(en.E_R.abs().sum()) == 0.0 and float(en.E_P.min()) > 0
+    en = constraint_energies(F, v, torch.tensor([1, 2]), table, ConstraintConfig(use_feasibility=False))
+    assert float(en.E_P.abs().sum()) == 0.0 and float(en.E_R.min()) > 0
+
+
+def test_predicted_log_ra_uses_the_preset_and_the_calibrated_coefficient(table):
+    F = torch.tensor([[10.0, 20.0]], dtype=torch.float64)
+    v = torch.tensor([[0.04, 0.02]], dtype=torch.float64)
+    got = predicted_log_ra(F, v, torch.tensor([2]), table)
+    expect = torch.tensor([[0.06, 0.06 - 0.16 * math.log(2) + 0.33 * math.log(0.5)]], dtype=torch.float64)
+    torch.testing.assert_close(got, expect)
+
+
+def test_guidance_with_the_diffusion_core_normaliser(table):
+    normalizer = pytest.importorskip("srdp_bench.diffusion.normalizer")
+    norm = normalizer.MinMaxNormalizer(Affine().low.float(), Affine().high.float())
+    x = _sample(5).float()
+    t32 = ProcessModel.load("coating", CalibratedLaw(
+        task="coating", task_version=load_task_config("coating").version, alpha=-0.16, beta=-0.28, gamma=0.33,
+        log_C={"square_hole_polishing": 0.0, "circular_hole_polishing": 0.06}, F_ref=10.0, omega_ref=2000.0,
+        v_ref=0.04, residual_std=0.05)).table()
+    idx = torch.full((x.shape[0],), 1)
+    cfg = ConstraintConfig(gamma_P=0.0)
+    before = constraint_energies(*_fv(norm, x), idx, t32, cfg).E_R
+    x2, _ = guidance_step(x, norm, idx, t32, cfg)
+    after = constraint_energies(*_fv(norm, x2), idx, t32, cfg).E_R
+    assert x2.dtype == torch.float32 and bool((after < before).all())

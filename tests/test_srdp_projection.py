@@ -1,0 +1,381 @@
+"""The minimum-change projection onto Omega = Omega_R ∩ Omega_P (srdp_bench.srdp.constraints).
+
+Property tests (hypothesis) on random stage data: the result lies in Omega whenever Omega is
+non-empty (built non-empty by construction), its change is minimal against brute-force grid
+searches (H = 1 and H = 2), projecting twice changes nothing, and an empty Omega gives the flag and
+the nearest point under the documented semantics (least L1 violation in log space, then nearest).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from srdp_bench.process_model import CalibratedLaw, ProcessModel
+from srdp_bench.srdp.constraints import (ActionLayout, ChunkParams, ChunkProjector, ConstraintConfig,
+                                         exact_violation, project_actions, project_box_strip, project_chunk)
+from srdp_bench.tasks.task_config import load_task_config
+
+FEAS = 1e-4   # ConstraintConfig.feas_tol default
+PROPS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.fixture(scope="module")
+def projectors():
+    return {H: ChunkProjector(ConstraintConfig(horizon=H)) for H in (1, 2, 16)}
+
+
+@st.composite
+def feasible_case(draw, H: int, coarse: bool = False):
+    """Stage data, a point known to be in Omega (a constant chunk at an anchor), and an input chunk.
+    ``coarse``: narrower bands and looser rates, so a coarse brute-force grid has feasible points."""
+    alpha = -draw(st.floats(0.05, 0.3))
+    gamma = draw(st.floats(0.15, 0.45))
+    F_min = draw(st.floats(2.0, 6.0))
+    F_max = F_min * draw(st.floats(2.0, 3.0) if coarse else st.floats(3.0, 8.0))
+    v_min = draw(st.floats(0.005, 0.015))
+    v_max = v_min * draw(st.floats(2.0, 3.0) if coarse else st.floats(3.0, 8.0))
+    dF = draw(st.floats(2.0, 5.0) if coarse else st.floats(0.3, 5.0))
+    dv = draw(st.floats(0.004, 0.03) if coarse else st.floats(0.001, 0.03))
+    tol = draw(st.floats(0.02, 0.2))
+    aF = draw(st.floats(math.log(F_min), math.log(F_max)))
+    av = draw(st.floats(math.log(v_min), math.log(v_max)))
+    b = alpha * aF + gamma * av + draw(st.floats(-0.9, 0.9)) * tol
+    linked = draw(st.booleans())
+    F_prev = max(math.exp(aF) + draw(st.floats(-0.9, 0.9)) * dF, 1e-3) if linked else float("nan")
+    v_prev = max(math.exp(av) + draw(st.floats(-0.9, 0.9)) * dv, 1e-5) if linked else float("nan")
+    p = ChunkParams(alpha=alpha, gamma=gamma, b=b, tol=tol, F_min=F_min, F_max=F_max, v_min=v_min, v_max=v_max,
+                    dF=dF, dv=dv, F_prev=F_prev, v_prev=v_prev)
+    spread = draw(st.floats(0.0, 1.5))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    F0 = np.exp(aF + spread * rng.standard_normal(H))
+    v0 = np.exp(av + spread * rng.standard_normal(H))
+    return p, F0, v0, (aF, av)
+
+
+def _obj(F, v, F0, v0):
+    return float(((np.log(F) - np.log(F0)) ** 2).sum() + ((np.log(v) - np.log(v0)) ** 2).sum())
+
+
+@PROPS
+@given(data=st.data())
+def test_result_lies_in_omega_when_omega_is_not_empty(projectors, data):
+    H = data.draw(st.sampled_from([1, 2, 16]))
+    p, F0, v0, (aF, av) = data.draw(feasible_case(H))
+    F, v, infeasible, viol, _ = projectors[H].project_one(F0, v0, p)
+    assert not infeasible, viol
+    assert exact_violation(np.log(F), np.log(v), p, projectors[H].cfg) <= FEAS
+    # never worse than the known member of Omega (the constant chunk at the anchor)
+    anchor = _obj(np.full(H, math.exp(aF)), np.full(H, math.exp(av)), F0, v0)
+    assert _obj(F, v, F0, v0) <= anchor + 1e-7
+
+
+@PROPS
+@given(data=st.data())
+def test_projecting_twice_changes_nothing(projectors, data):
+    H = data.draw(st.sampled_from([2, 16]))
+    p, F0, v0, _ = data.draw(feasible_case(H))
+    proj = projectors[H]
+    F1, v1, inf1, _, _ = proj.project_one(F0, v0, p)
+    F2, v2, inf2, _, _ = proj.project_one(F1, v1, p)
+    assert not inf1 and not inf2
+    np.testing.assert_allclose(np.log(F2), np.log(F1), atol=1e-6)
+    np.testing.assert_allclose(np.log(v2), np.log(v1), atol=1e-6)
+
+
+def _grid_feasible(A, Bv, p, prev_a=None, prev_b=None):
+    """Exact feasibility of grid points (log F, log v) for one step; optional previous step."""
+    ok = np.abs(p.alpha * A + p.gamma * Bv - p.b) <= p.tol
+    Fp = math.exp(prev_a) if prev_a is not None else p.F_prev
+    vp = math.exp(prev_b) if prev_b is not None else p.v_prev
+    if math.isfinite(Fp):
+        ok &= np.abs(np.exp(A) - Fp) <= p.dF
+        ok &= np.abs(np.exp(Bv) - vp) <= p.dv
+    return ok
+
+
+@settings(max_examples=25, deadline=None)
+@given(data=st.data())
+def test_minimal_change_against_brute_force_h1(projectors, data):
+    p, F0, v0, _ = data.draw(feasible_case(1))
+    F, v, infeasible, _, _ = projectors[1].project_one(F0, v0, p)
+    assert not infeasible
+    n = 301
+    A, Bv = np.meshgrid(np.linspace(math.log(p.F_min), math.log(p.F_max), n),
+                        np.linspace(math.log(p.v_min), math.log(p.v_max), n), indexing="ij")
+    ok = _grid_feasible(A, Bv, p)
+    d = (A - math.log(F0[0])) ** 2 + (Bv - math.log(v0[0])) ** 2
+    ours = _obj(F, v, F0, v0)
+    assert ok.any(), "the grid is too coarse to test this case"
+    if ok.any():
+        best = float(d[ok].min())
+        assert ours <= best + 1e-7          # no feasible grid point is closer
+        h = max(math.log(p.F_max / p.F_min), math.log(p.v_max / p.v_min)) / (n - 1)
+        assert best <= ours + 4 * h * (math.sqrt(ours) + h) + 1e-9   # and the grid gets close to ours
+
+
+@settings(max_examples=15, deadline=None)
+@given(data=st.data())
+def test_minimal_change_against_brute_force_h2(projectors, data):
+    p, F0, v0, _ = data.draw(feasible_case(2, coarse=True))
+    F, v, infeasible, _, _ = projectors[2].project_one(F0, v0, p)
+    assert not infeasible
+    n = 41
+    ga = np.linspace(math.log(p.F_min), math.log(p.F_max), n)
+    gb = np.linspace(math.log(p.v_min), math.log(p.v_max), n)
+    A1, B1 = np.meshgrid(ga, gb, indexing="ij")
+    ok1 = _grid_feasible(A1, B1, p)
+    d1 = (A1 - math.log(F0[0])) ** 2 + (B1 - math.log(v0[0])) ** 2
+    strip2 = np.abs(p.alpha * A1 + p.gamma * B1 - p.b) <= p.tol
+    d2 = (A1 - math.log(F0[1])) ** 2 + (B1 - math.log(v0[1])) ** 2
+    i1, i2 = np.flatnonzero(ok1), np.flatnonzero(strip2)
+    assert len(i1) and len(i2), "the grid is too coarse to test this case"
+    a1, b1, a2, b2 = A1.ravel()[i1], B1.ravel()[i1], A1.ravel()[i2], B1.ravel()[i2]
+    rate = (np.abs(np.exp(a2)[None, :] - np.exp(a1)[:, None]) <= p.dF) & \
+           (np.abs(np.exp(b2)[None, :] - np.exp(b1)[:, None]) <= p.dv)
+    total = d1.ravel()[i1][:, None] + d2.ravel()[i2][None, :]
+    assert rate.any(), "the grid is too coarse to test this case"
+    assert _obj(F, v, F0, v0) <= float(total[rate].min()) + 1e-7
+
+
+def _corner_case(H, linked: bool):
+    """The roughness strip misses the bands: b above the largest alpha log F + gamma log v."""
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-0.16 * math.log(4.0) + 0.33 * math.log(0.06) + 0.5, tol=0.1,
+                    F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06, dF=3.0, dv=0.02,
+                    F_prev=10.0 if linked else float("nan"), v_prev=0.03 if linked else float("nan"))
+    return p
+
+
+def test_empty_omega_gives_flag_and_the_corner(projectors):
+    p = _corner_case(16, linked=False)
+    rng = np.random.default_rng(0)
+    F0, v0 = rng.uniform(5, 20, 16), rng.uniform(0.01, 0.05, 16)
+    F, v, infeasible, viol, _ = projectors[16].project_one(F0, v0, p)
+    assert infeasible and viol > 0.1
+    np.testing.assert_allclose(F, 4.0, rtol=1e-6)    # least violation of the strip: F_min, v_max
+    np.testing.assert_allclose(v, 0.06, rtol=1e-6)
+
+
+@settings(max_examples=15, deadline=None)
+@given(F0=st.floats(2.0, 40.0), v0=st.floats(0.004, 0.09), F_prev=st.floats(0.0, 30.0), v_prev=st.floats(0.0, 0.08),
+       shift=st.floats(0.3, 1.5))
+def test_empty_omega_nearest_point_h1_brute_force(projectors, F0, v0, F_prev, v_prev, shift):
+    """H = 1, linked: the slack problem's optimum (weighted L1 violation in log space + change),
+    against a brute-force grid over the bands."""
+    proj = projectors[1]
+    w = proj.cfg.slack_weight
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-0.16 * math.log(4.0) + 0.33 * math.log(0.06) + shift, tol=0.1,
+                    F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06, dF=3.0, dv=0.02, F_prev=F_prev, v_prev=v_prev)
+    F, v, infeasible, _, _ = proj.project_one(np.array([F0]), np.array([v0]), p)
+    assert infeasible
+    assert p.F_min - 1e-9 <= F[0] <= p.F_max + 1e-9 and p.v_min - 1e-9 <= v[0] <= p.v_max + 1e-9
+
+    def penalised(a, b):
+        s = np.maximum(np.abs(p.alpha * a + p.gamma * b - p.b) - p.tol, 0.0)
+        for x, x0, d in ((a, F_prev, p.dF), (b, v_prev, p.dv)):
+            s = s + np.maximum(x - math.log(x0 + d), 0.0)
+            if x0 > d:
+                s = s + np.maximum(math.log(x0 - d) - x, 0.0)
+        return w * s + (a - math.log(F0)) ** 2 + (b - math.log(v0)) ** 2
+
+    n = 401
+    A, Bv = np.meshgrid(np.linspace(math.log(4.0), math.log(25.0), n), np.linspace(math.log(0.008), math.log(0.06), n),
+                        indexing="ij")
+    best = float(penalised(A, Bv).min())
+    ours = float(penalised(np.log(F[0]), np.log(v[0])))
+    assert ours <= best + 1e-6 * max(1.0, best)
+
+
+def test_stage_entry_from_zero_force_is_flagged_and_ramps(projectors):
+    """prev = (0, 0) (the stage starts from no contact): the first step cannot reach the force band
+    within one rate step; the bands hold, the rate is exceeded as little as possible."""
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=0.0, v_prev=0.0)
+    F0, v0 = np.full(16, 12.0), np.full(16, 0.04)
+    F, v, infeasible, viol, _ = projectors[16].project_one(F0, v0, p)
+    assert infeasible
+    assert F[0] == pytest.approx(4.0, rel=1e-6)
+    assert viol == pytest.approx(4.0 / 3.0 - 1.0, rel=1e-3)
+    assert np.all(np.abs(np.diff(F)) <= 3.0 + 1e-6) and np.all(np.abs(np.diff(v)) <= 0.02 + 1e-8)
+    assert np.all(F >= 4.0 - 1e-9) and np.all(v >= 0.008 - 1e-12)
+
+
+def test_box_strip_closed_form_against_brute_force():
+    rng = np.random.default_rng(1)
+    lo, hi = (math.log(4.0), math.log(0.008)), (math.log(25.0), math.log(0.06))
+    A, Bv = np.meshgrid(np.linspace(lo[0], hi[0], 501), np.linspace(lo[1], hi[1], 501), indexing="ij")
+    for _ in range(60):
+        al, ga = -rng.uniform(0.05, 0.3), rng.uniform(0.1, 0.5)
+        c, tol = rng.uniform(-3.0, 0.5), rng.uniform(0.02, 0.3)
+        y0 = rng.uniform([-1.0, -7.0], [5.0, -1.5])
+        a, b = project_box_strip(np.array([y0[0]]), np.array([y0[1]]), al, ga, c - tol, c + tol, lo, hi)
+        viol = np.maximum(np.abs(al * A + ga * Bv - c) - tol, 0.0)
+        d = (A - y0[0]) ** 2 + (Bv - y0[1]) ** 2
+        ours = float((a[0] - y0[0]) ** 2 + (b[0] - y0[1]) ** 2)
+        ours_v = max(abs(al * a[0] + ga * b[0] - c) - tol, 0.0)
+        if (viol == 0).any():
+            assert ours_v <= 1e-12 and ours <= float(d[viol == 0].min()) + 1e-12
+        else:
+            assert ours_v <= float(viol.min()) + 1e-12
+
+
+def test_box_strip_without_box_is_the_strip_projection():
+    a, b = project_box_strip(np.array([0.0]), np.array([0.0]), -0.2, 0.3, 0.5, 0.7, (-np.inf, -np.inf), (np.inf, np.inf))
+    s = -0.2 * a[0] + 0.3 * b[0]
+    assert s == pytest.approx(0.5)
+    assert a[0] / b[0] == pytest.approx(-0.2 / 0.3)   # moved along the normal
+
+
+def test_backends_agree():
+    rng = np.random.default_rng(3)
+    cfg_o, cfg_q = ConstraintConfig(), ConstraintConfig(backend="qpsolvers")
+    po, pq = ChunkProjector(cfg_o), ChunkProjector(cfg_q)
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
+    for _ in range(3):
+        F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
+        Fo, vo, io, _, no = po.project_one(F0, v0, p)
+        Fq, vq, iq, _, nq = pq.project_one(F0, v0, p)
+        assert no > 0 and nq > 0 and not io and not iq        # the rate rows bind: the QP path ran
+        np.testing.assert_allclose(np.log(Fo), np.log(Fq), atol=1e-3)
+        np.testing.assert_allclose(np.log(vo), np.log(vq), atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def coating_table():
+    cfg = load_task_config("coating")
+    law = CalibratedLaw(task="coating", task_version=cfg.version, alpha=-0.16, beta=-0.28, gamma=0.33,
+                        log_C={"square_hole_polishing": 0.0, "circular_hole_polishing": 0.06},
+                        F_ref=10.0, omega_ref=2000.0, v_ref=0.04, residual_std=0.05)
+    return ProcessModel.load("coating", law).table(dtype=torch.float64)
+
+
+def test_batch_projection_skips_non_process_stages_and_uses_the_stage_tolerance(coating_table):
+    cfg = ConstraintConfig()
+    g = torch.Generator().manual_seed(0)
+    F = 4 + 25 * torch.rand(3, 16, generator=g, dtype=torch.float64)
+    v = 0.005 + 0.06 * torch.rand(3, 16, generator=g, dtype=torch.float64)
+    stage = torch.tensor([0, 1, 2])           # stabilisation (not a process stage), square, circle
+    prev = torch.tensor([[10.0, 0.03], [10.0, 0.03], [float("nan"), float("nan")]], dtype=torch.float64)
+    res = project_chunk(F, v, stage, coating_table, cfg, prev)
+    assert res.skipped.tolist() == [True, False, False]
+    assert torch.equal(res.F[0], F[0]) and torch.equal(res.v[0], v[0])
+    assert not res.infeasible.any()
+    tol = cfg.tolerance_scale * 0.22
+    log_ra = coating_table.log_C_bar[stage[1:], None] + coating_table.alpha * torch.log(res.F[1:] / 10.0) \
+        + coating_table.gamma * torch.log(res.v[1:] / 0.04)
+    assert float((log_ra - math.log(1.0)).abs().max()) <= tol + 1e-6
+    assert float((res.F[1].diff().abs()).max()) <= 3.0 + 1e-6 and float((res.F[1, 0] - 10.0).abs()) <= 3.0 + 1e-6
+
+
+def test_project_actions_writes_back_only_force_and_feed(coating_table):
+    class Affine:
+        low = torch.zeros(18, dtype=torch.float64)
+        high = torch.ones(18, dtype=torch.float64)
+        high[14], high[13] = 40.0, 0.08
+
+        def normalize(self, x):
+            return 2 * (x - self.low) / (self.high - self.low) - 1
+
+        def unnormalize(self, y):
+            return (y + 1) * 0.5 * (self.high - self.low) + self.low
+
+    norm = Affine()
+    x = torch.rand(2, 16, 18, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 2 - 1
+    proj = ChunkProjector(ConstraintConfig())
+    out, res = project_actions(x, norm, torch.tensor([1, 2]), coating_table, proj)
+    lay = ActionLayout()
+    others = [i for i in range(18) if i not in (lay.force, lay.feed)]
+    assert torch.equal(out[..., others], x[..., others])
+    phys = norm.unnormalize(out)
+    torch.testing.assert_close(phys[..., lay.force], res.F)
+    torch.testing.assert_close(phys[..., lay.feed], res.v)
+
+
+def test_ablation_switches():
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
+    F0, v0 = np.full(4, 30.0), np.full(4, 0.07)       # above both bands, off the strip
+    no_rough = ChunkProjector(ConstraintConfig(horizon=4, use_roughness=False))
+    F, v, inf, _, _ = no_rough.project_one(F0, v0, p)
+    assert not inf and F.max() <= 25.0 + 1e-9 and abs(F[0] - 10.0) <= 3.0 + 1e-6   # bands and rates only
+    no_feas = ChunkProjector(ConstraintConfig(horizon=4, use_feasibility=False))
+    F, v, inf, _, _ = no_feas.project_one(F0, v0, p)
+    assert not inf and np.all(np.abs(-0.16 * np.log(F) + 0.33 * np.log(v) - p.b) <= p.tol + 1e-9)
+    assert F.max() > 25.0                                                          # bands ignored
+
+
+@pytest.mark.parametrize("kwargs, msg", [
+    (dict(gamma_R=0.01, gamma_P=0.02), "must exceed gamma_P"),
+    (dict(gamma_R=0.02, gamma_P=0.02), "must exceed gamma_P"),
+    (dict(k_c=-2), "k_c"),
+    (dict(horizon=4, weights=(1.0, 1.0)), "weights has 2"),
+    (dict(horizon=2, weights=(0.0, 0.0)), "not all 0"),
+    (dict(tolerance_scale=0.0), "tolerance_scale"),
+    (dict(tol_R=-0.1), "tol_R"),
+    (dict(slack_weight=0.0), "slack_weight"),
+    (dict(max_sqp_iters=0), "max_sqp_iters"),
+    (dict(backend="cvxopt"), "backend"),
+])
+def test_config_validation(kwargs, msg):
+    with pytest.raises(ValueError, match=msg):
+        ConstraintConfig(**kwargs)
+
+
+def test_config_phases():
+    cfg = ConstraintConfig(k_c=10)
+    assert [k for k in (90, 84, 12, 10, 6, 0) if cfg.guided(k)] == [90, 84, 12]
+    assert [k for k in (90, 84, 12, 10, 6, 0) if cfg.projected(k)] == [10, 6, 0]
+
+
+def test_action_layout_matches_the_env():
+    from srdp_bench.tasks.process_controller import I_FEED, I_FORCE, I_OMEGA
+
+    lay = ActionLayout()
+    assert (lay.force, lay.feed, lay.omega) == (I_FORCE, I_FEED, I_OMEGA)
+
+
+def test_chunk_projector_checks_shapes(coating_table):
+    proj = ChunkProjector(ConstraintConfig(horizon=8))
+    with pytest.raises(ValueError, match=r"\(B, 8\)"):
+        proj(torch.ones(2, 16), torch.ones(2, 16), torch.tensor([1, 1]), coating_table)
+    # a list of all (H, shape) pairs it accepts
+    for B in (1, 3):
+        res = proj(torch.full((B, 8), 10.0), torch.full((B, 8), 0.04), torch.ones(B, dtype=torch.long), coating_table)
+        assert res.F.shape == (B, 8) and res.infeasible.shape == (B,)
+
+
+def test_inner_linearisation_keeps_rate_rows_exact():
+    """Every QP iterate of the convex-concave sequence meets the exact rate limits (inner approximation)."""
+    cfg = ConstraintConfig()
+    proj = ChunkProjector(cfg)
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
+    seen = []
+    solve = proj._hard.solve
+
+    def spy(*a):
+        out = solve(*a)
+        if out is not None:
+            seen.append(out[0][:32].copy())
+        return out
+
+    proj._hard.solve = spy
+    rng = np.random.default_rng(5)
+    F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
+    proj.project_one(F0, v0, p)
+    assert len(seen) >= 2
+    y0 = np.r_[np.log(F0), np.log(v0)]
+    objs = []
+    for y in seen:
+        F, v = np.exp(y[:16]), np.exp(y[16:])
+        assert np.all(np.abs(np.diff(np.r_[10.0, F])) <= 3.0 * (1 + 1e-5))
+        assert np.all(np.abs(np.diff(np.r_[0.03, v])) <= 0.02 * (1 + 1e-5))
+        objs.append(float(((y - y0) ** 2).sum()))
+    assert all(b <= a + 1e-6 for a, b in zip(objs, objs[1:]))   # the objective never increases
