@@ -11,5 +11,6 @@ warnings.filterwarnings("ignore", message=r"'srdp_bench\.baselines\.[a-z_0-9]+' 
                         category=RuntimeWarning)
 
 from . import bc_mlp, dp, expert  # noqa: E402
+from . import srdp  # noqa: E402
 
-__all__ = ["bc_mlp", "dp", "expert"]
+__all__ = ["bc_mlp", "dp", "expert", "srdp"]

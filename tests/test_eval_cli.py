@@ -88,9 +88,11 @@ def assert_png(path: Path, min_bytes: int = 8000):
 
 def test_unknown_names_exit_2_and_list_the_valid_ones(proto, tmp_path, capsys):
     out = str(tmp_path / "x")
-    assert main(["--out", out, "--no-progress"]) == 2          # default policy srdp is not registered yet
+    assert main(["--out", out, "--no-progress"]) == 2          # default policy srdp: no checkpoint ships yet
+    assert "srdp_coating.pt" in capsys.readouterr().err
+    assert main(["--policy", "nope", "--out", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "unknown policy 'srdp'; valid:" in err and "expert" in err and "test-hold" in err
+    assert "unknown policy 'nope'; valid:" in err and "expert" in err and "test-hold" in err
     assert ev(proto, "--policy", "test-hold", "--task", "nope", "--out", out) == 2
     err = capsys.readouterr().err
     assert "unknown task 'nope'; valid:" in err and "coating" in err and "all" in err
