@@ -230,13 +230,7 @@ class SRDPPolicy(DiffusionPolicy):
         return self.filter.update(logits)
 
     def act(self, obs) -> torch.Tensor:
-        if not torch.is_tensor(obs):
-            if isinstance(obs, dict):
-                raise TypeError(f"{self.name} needs flat state observations (obs_mode='state'), got a dict")
-            obs = torch.as_tensor(obs)
-        obs = obs.to(self.device, torch.float32)
-        if obs.dim() == 1:
-            obs = obs.unsqueeze(0)
+        obs = self.obs_batch(obs)
         self.observe_stage(obs)
         a = super().act(obs)
         self.last_executed = torch.stack([a[:, ENV_LAYOUT.force], a[:, ENV_LAYOUT.feed]], -1).detach().clone()

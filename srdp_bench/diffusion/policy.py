@@ -124,14 +124,17 @@ class DiffusionPolicy(Policy):
         if seed is not None:
             self.generator.manual_seed(int(seed))
 
-    def act(self, obs) -> torch.Tensor:
+    def obs_batch(self, obs) -> torch.Tensor:
+        """The env's flat state observation as a (N, D) float tensor on the policy's device."""
         if not torch.is_tensor(obs):
             if isinstance(obs, dict):
                 raise TypeError(f"{self.name} needs flat state observations (obs_mode='state'), got a dict")
             obs = torch.as_tensor(obs)
         obs = obs.to(self.device, torch.float32)
-        if obs.dim() == 1:
-            obs = obs.unsqueeze(0)
+        return obs.unsqueeze(0) if obs.dim() == 1 else obs
+
+    def act(self, obs) -> torch.Tensor:
+        obs = self.obs_batch(obs)
         self.history.push(obs)
         if self.queue.empty:
             chunk = self.predict_chunk(self.history.get())
