@@ -116,13 +116,15 @@ class ScriptedExpert:
         """Spindle speed (rpm) commanded in stage ``st``: the override's, else the stage preset."""
         return self.override[st.name][2] if st.name in self.override else st["spindle_rpm"]
 
-    def _feed(self, plan: PlanBase, st) -> float:
+    def _feed(self, plan: PlanBase, st, force: float | None = None) -> float:
         """Feed (m/s) for stage ``st``: the override's; else the nominal iso-roughness feed at the
-        preferred force, with the operator's error and slow drift, inside the feed band."""
+        preferred force (``force``, default the style's), with the operator's error and slow drift,
+        inside the feed band."""
         if st.name in self.override:
             return self.override[st.name][1]
         law, s = self.env.law, plan.style
-        v = law.feed_for(st["target_ra"], s.force, st["spindle_rpm"], st["stage_factor"]) * (1 + s.feed_error)
+        force = s.force if force is None else force
+        v = law.feed_for(st["target_ra"], force, st["spindle_rpm"], st["stage_factor"]) * (1 + s.feed_error)
         if "slow_feed" in self.faults:
             v *= SLOW_FEED_FACTOR
         v *= 1 + s.drift_amp * math.sin(2 * math.pi * plan.t / s.drift_period)

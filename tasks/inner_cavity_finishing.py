@@ -191,8 +191,7 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         wall = sum(torch.linalg.norm(f, dim=-1) for k, f in forces.items() if k.startswith("wall_"))
         self._lug_contact = wall   # during transport the disc lifts the lug: contact is expected there
         cur = self.tracker.stage.clamp(max=len(self.cfg.stages) - 1)
-        in_process = torch.tensor([s.kind in ("polish", "chamfer") for s in self.cfg.stages], device=self.device)[cur]
-        hit = (wall > self.cfg["tool"]["collision_force"]) & in_process & ~self.tracker.workflow_done
+        hit = (wall > self.cfg["tool"]["collision_force"]) & self.tracker.is_polish[cur] & ~self.tracker.workflow_done
         self.wall_now = hit.float()
         self.wall_steps = self.wall_steps + self.wall_now
         self.acc[:, ACC_WALL] += self.wall_now

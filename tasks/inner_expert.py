@@ -331,15 +331,7 @@ class InnerExpert(ScriptedExpert):
     def _process_cmd(self, a: torch.Tensor, plan: _Plan, st, force: float) -> None:
         """Spindle on at the stage's speed, the stage's force (``force`` unless overridden) and feed."""
         a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
-        a[I_FORCE], a[I_FEED] = self._force(st, force), self._feed_at(plan, st, force)
-
-    def _feed_at(self, plan: _Plan, st, force: float) -> float:
-        saved = plan.style.force
-        plan.style.force = force   # the shared feed rule reads the style's force
-        try:
-            return self._feed(plan, st)
-        finally:
-            plan.style.force = saved
+        a[I_FORCE], a[I_FEED] = self._force(st, force), self._feed(plan, st, force)
 
     def _bevel_rotation(self, i: int, edge: int, n_w: torch.Tensor) -> torch.Tensor:
         """Axis-angle (3,) of the tool frame on a bevel: z into the surface; the free spin about z
@@ -392,7 +384,7 @@ class InnerExpert(ScriptedExpert):
             if float(env.force_meas[i]) > 0.6 * self._force(st, s.chamfer_force):
                 self._go(plan, "ch_traverse")
         elif step == "traverse":
-            v = self._feed_at(plan, st, s.chamfer_force)
+            v = self._feed(plan, st, s.chamfer_force)
             local = self._fix_R[i].T @ (right - self._fix_p[i])
             plan.edge_t = float(((local - geom.centers[edge]) * geom.directions[edge]).sum())
             look = min(plan.edge_t + 0.006, t_end)
