@@ -10,7 +10,7 @@ import warnings
 warnings.filterwarnings("ignore", message=r"'srdp_bench\.baselines\.[a-z_0-9]+' found in sys\.modules after import",
                         category=RuntimeWarning)
 
-from . import bc_mlp, dp, expert  # noqa: E402
-from . import srdp  # noqa: E402
+from . import acp, bc_mlp, dp, expert  # noqa: E402
+from . import hil, srdp  # noqa: E402
 
-__all__ = ["bc_mlp", "dp", "expert", "srdp"]
+__all__ = ["acp", "bc_mlp", "dp", "expert", "hil", "srdp"]

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -201,6 +202,7 @@ class SRDPPolicy(DiffusionPolicy):
         self.last_executed: torch.Tensor | None = None   # (B, 2) last executed (F, v)
         self.last_projection = None
         self.last_stage: torch.Tensor | None = None
+        self.chunk_timing: dict[str, float] = {}   # wall s in the guide / project hooks of the last chunk
 
     # -------------------------------------------------------------- construction
     @classmethod
@@ -275,15 +277,24 @@ class SRDPPolicy(DiffusionPolicy):
         prev = self._prev_link(stage, B)
         constrained = bool(self.table.gather(stage)["is_process"].any()) and (cc.use_roughness or cc.use_feasibility)
         guide = project = None
+        timing = dict(guidance_s=0.0, projection_s=0.0, guidance_calls=0, projection_calls=0)
         if constrained:
             def guide(k, x, x0):
-                return guidance_step(x, norm, stage, table, cc, prev, layout)[0]
+                t0 = time.perf_counter()
+                out = guidance_step(x, norm, stage, table, cc, prev, layout)[0]
+                timing["guidance_s"] += time.perf_counter() - t0
+                timing["guidance_calls"] += 1
+                return out
 
             def project(k, x, x0):
+                t0 = time.perf_counter()
                 out, res = project_actions(x, norm, stage, table, self.projector, prev, layout)
+                timing["projection_s"] += time.perf_counter() - t0
+                timing["projection_calls"] += 1
                 self.last_projection = res
                 return out
         self.last_projection = None
+        self.chunk_timing = timing
         return self.model.sample(obs_n, e, noise=noise, generator=self.generator, guide=guide, project=project,
                                  k_c=cc.k_c)
 
@@ -298,6 +309,9 @@ class SRDPTrainer(MethodTrainer):
     def dataset(self, cfg: SRDPTrainConfig) -> DemoDataset:
         ds = DemoDataset(cfg.demo_paths, cfg.model.obs_horizon, cfg.model.pred_horizon,
                          label_history=cfg.stage_history + 1, max_trajectories=cfg.max_trajectories)
+        # the tracker reports stage == S ("workflow done") on a demo's final observation only; that
+        # observation belongs to the last stage as far as a policy is concerned
+        ds.stage.clamp_(max=task_num_stages(cfg.task) - 1)
         self._ds = ds
         return ds
 

@@ -97,6 +97,9 @@ class BenchConfig:
     """checkpoint for --policy (default: the policy's shipped checkpoint for the task)"""
     chunks: int = 50
     """timed action chunks per policy"""
+    latency_stage: str | None = "auto"
+    """stage whose entry state every latency episode starts in ("auto": the task's first polishing stage,
+    where SRDP's guidance and projection run; "none": the workflow's start)"""
     chunk_warmup: int = 5
     """untimed chunks before them"""
     train_steps: int = 30
@@ -106,6 +109,29 @@ class BenchConfig:
     """torch threads for the training-throughput figure"""
     skip_step: bool = False
     """do not time the env control step"""
+
+
+LATENCY_BUDGET_RATIO = 1.25   # a constrained policy's chunk latency / DP's, p50 in the same run
+PROJECTION_BUDGET_MS = 1.0    # SRDP's projection time per chunk, p95
+
+
+def latency_stage(cfg: "BenchConfig") -> str | None:
+    """The stage latency episodes start in (see ``BenchConfig.latency_stage``)."""
+    if cfg.latency_stage in (None, "none"):
+        return None
+    if cfg.latency_stage != "auto":
+        return cfg.latency_stage
+    from srdp_bench.tasks.task_config import load_task_config
+    stages = load_task_config(cfg.task).stages
+    return next(st.name for st in stages if st.kind in ("polish", "chamfer"))
+
+
+def latency_ratios(policies: dict[str, dict]) -> dict[str, float]:
+    """p50 chunk latency of every non-DP chunked policy over DP's, when DP was measured in the same run."""
+    if "dp" not in policies:
+        return {}
+    base = policies["dp"]["chunk_latency"]["p50_ms"]
+    return {n: r["chunk_latency"]["p50_ms"] / base for n, r in policies.items() if n != "dp"}
 
 
 def task_env_id(task: str) -> str:
@@ -331,7 +357,7 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             print(f"policy {name}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} warm-up) "
                   f"and training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
             lat = measure_chunk_latency(name, cfg.task, cfg.checkpoint, chunks=cfg.chunks, warmup=cfg.chunk_warmup,
-                                        seed=cfg.seed, env_kwargs=ENV_KWARGS)
+                                        seed=cfg.seed, env_kwargs=ENV_KWARGS, stage=latency_stage(cfg))
             thr = measure_train_throughput(name, cfg.task, cfg.checkpoint, steps=cfg.train_steps,
                                            warmup=cfg.train_warmup, threads=cfg.train_threads)
             record["policies"][name] = {"chunk_latency": lat, "train_throughput": thr}
@@ -363,6 +389,19 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             lat, thr = r["chunk_latency"], r["train_throughput"]
             print(f"{name:<12}{lat['p50_ms']:>13.2f}{lat['p95_ms']:>9.2f}{lat['per_step_ms']:>9.2f}{lat['threads']:>9}"
                   f"{thr['samples_per_s']:>17.1f}{thr['threads']:>9}")
+        print(f"(latency episodes start in: {latency_stage(cfg) or 'the workflow start'}; ms/step = mean over every act call)")
+        for name, r in record["policies"].items():
+            for part, st in r["chunk_latency"].get("parts", {}).items():
+                line = (f"{name} {part} per chunk: p50 {st['p50_ms']:.3f} ms, p95 {st['p95_ms']:.3f} ms, "
+                        f"max {st['max_ms']:.3f} ms")
+                if part == "projection":
+                    line += f" (budget {PROJECTION_BUDGET_MS:.0f} ms at p95) {_verdict(st['p95_ms'] <= PROJECTION_BUDGET_MS)}"
+                print(line)
+        ratios = latency_ratios(record["policies"])
+        for name, ratio in ratios.items():
+            print(f"chunk latency {name} / dp (p50, same run): {ratio:.2f}x (budget {LATENCY_BUDGET_RATIO:.2f}x) "
+                  f"{_verdict(ratio <= LATENCY_BUDGET_RATIO)}")
+        record["latency_ratio_vs_dp"] = ratios
     if cfg.json is not None:
         cfg.json.parent.mkdir(parents=True, exist_ok=True)
         cfg.json.write_text(_json.dumps(record, indent=1) + "\n")

@@ -161,6 +161,22 @@ class DemoDataset:
                     files=[dict(path=str(f.path), name=f.path.name, sha256=f.sha256, trajectories=f.trajectories)
                            for f in self.files])
 
+    def signal_after_actions(self, name: str) -> torch.Tensor:
+        """(sum T,) the process signal ``name`` (e.g. ``"force"``, N) measured after each action row of
+        ``actions``, i.e. at obs[t+1] of its trajectory; names come from the demo file's ``process_signals``."""
+        names = list((self.meta.get("process_signals") or {}).keys())
+        if name not in names or self.process.shape[1] != len(names):
+            raise KeyError(f"demo files have no process signal {name!r}; they record: {', '.join(names) or 'none'}")
+        traj = torch.repeat_interleave(torch.arange(self.num_trajectories), self.lengths)
+        t = torch.arange(int(self.lengths.sum())) - self._act_start[traj]
+        return self.process[self._obs_start[traj] + t + 1, names.index(name)]
+
+    def replace_actions(self, actions: torch.Tensor) -> None:
+        """Swap the action rows (sum T, A') for a method's own action representation (same rows, any width)."""
+        if actions.dim() != 2 or actions.shape[0] != self.actions.shape[0]:
+            raise ValueError(f"need ({self.actions.shape[0]}, A') actions, got {tuple(actions.shape)}")
+        self.actions = actions.to(torch.float32).contiguous()
+
     # ------------------------------------------------------------------ windows
     def get_batch(self, indices: torch.Tensor | Sequence[int]) -> dict[str, torch.Tensor]:
         idx = torch.as_tensor(indices, dtype=torch.long)

@@ -4,7 +4,12 @@
   (observation normalisation, the sampling loop with every hook the policy uses, unnormalisation,
   decoding), as the harness sees them, in the task env with the bench's settings. The env is
   stepped with the policy's own actions between chunks (untimed), so the observations are real;
-  the first ``warmup`` chunks are dropped. Reports p50/p95/mean/max in ms and the torch threads.
+  the first ``warmup`` chunks are dropped. ``stage`` starts every episode in that stage's entry
+  state (``env.skip_to_stage``), e.g. a polishing stage, where SRDP's constraints are active.
+  Reports p50/p95/mean/max in ms, the mean over *every* ``act`` call (per-step work such as SRDP's
+  stage filter included) and the torch threads. A policy that sets ``chunk_timing`` (seconds spent
+  in named parts of the last chunk, e.g. SRDP's ``guidance_s`` / ``projection_s``) gets those
+  parts' statistics too.
 * :func:`measure_train_throughput`: training samples per second of the method's real training step
   (:class:`srdp_bench.training.Run`: batch gather, normalisation, loss, backward, AdamW, EMA) with
   the network size and batch of the policy's checkpoint (or the defaults), on the demo file when
@@ -35,7 +40,8 @@ def _stats_ms(xs: list[float]) -> dict[str, float]:
 
 
 def measure_chunk_latency(policy_name: str, task: str, checkpoint: Path | None = None, *, chunks: int = 50,
-                          warmup: int = 5, seed: int = 0, threads: int = 1, env_kwargs: dict | None = None) -> dict[str, Any]:
+                          warmup: int = 5, seed: int = 0, threads: int = 1, env_kwargs: dict | None = None,
+                          stage: str | None = None) -> dict[str, Any]:
     import gymnasium as gym
 
     import srdp_bench.tasks  # noqa: F401  (registers the envs)
@@ -52,9 +58,25 @@ def measure_chunk_latency(policy_name: str, task: str, checkpoint: Path | None =
         policy = make_policy(policy_name, env, task, checkpoint)
         if not hasattr(policy, "queue"):
             raise ValueError(f"policy {policy_name!r} does not predict action chunks")
-        obs, _ = env.reset(seed=seed)
-        policy.reset(seed=seed)
+        stage_idx = None
+        if stage is not None:
+            names = list(env.unwrapped.cfg.stage_names)
+            if stage not in names:
+                raise ValueError(f"unknown stage {stage!r} for task {task!r}; valid: {', '.join(names)}")
+            stage_idx = names.index(stage)
+
+        def start(reset_seed):
+            o, _ = env.reset(seed=reset_seed)
+            if stage_idx is not None:
+                env.unwrapped.skip_to_stage(stage_idx)
+                o = env.unwrapped.get_obs()
+            policy.reset(seed=reset_seed)
+            return o
+
+        obs = start(seed)
         times: list[float] = []
+        parts: dict[str, list[float]] = {}
+        all_acts: list[float] = []
         steps = 0
         with torch.inference_mode():
             while len(times) < warmup + chunks:
@@ -62,21 +84,27 @@ def measure_chunk_latency(policy_name: str, task: str, checkpoint: Path | None =
                 t0 = time.perf_counter()
                 action = policy.act(obs)
                 dt = time.perf_counter() - t0
+                if len(times) >= warmup:
+                    all_acts.append(dt)
                 if new_chunk:
+                    if len(times) >= warmup:
+                        for k, v in (getattr(policy, "chunk_timing", None) or {}).items():
+                            if k.endswith("_s"):
+                                parts.setdefault(k[:-2], []).append(float(v))
                     times.append(dt)
                 obs, _, term, trunc, _ = env.step(action)
                 steps += 1
                 if bool(term.any()) or bool(trunc.any()):
-                    obs, _ = env.reset()
-                    policy.reset()
+                    obs = start(seed + steps)
     finally:
         env.close()
         torch.set_num_threads(old_threads)
     timed = times[warmup:]
     cfg = getattr(policy, "cfg", None)
     out = {"policy": policy_name, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
-           "threads": threads, "warmup_chunks": warmup, "env_steps": steps, **_stats_ms(timed),
-           "per_step_ms": 1e3 * statistics.fmean(timed) / (cfg.action_horizon if cfg else 1), "chunk_s": timed}
+           "stage": stage, "threads": threads, "warmup_chunks": warmup, "env_steps": steps, **_stats_ms(timed),
+           "per_step_ms": 1e3 * statistics.fmean(all_acts), "chunk_s": timed,
+           "parts": {k: _stats_ms(v) for k, v in parts.items()}}
     if cfg is not None:
         out.update(sampler=cfg.sampler, inference_steps=cfg.num_inference_steps, action_horizon=cfg.action_horizon,
                    pred_horizon=cfg.pred_horizon)

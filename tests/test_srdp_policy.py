@@ -224,11 +224,50 @@ def test_ablations_register_and_differ(trained):
     assert torch.count_nonzero(e) == 0
 
 
-def test_missing_default_checkpoint_names_file_and_command():
-    path = default_checkpoint_path("srdp", "coating")
-    if path.is_file():
-        pytest.skip("a shipped srdp checkpoint exists")
+def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
+    import srdp_bench.baselines.srdp as srdp_mod
+    path = tmp_path / "srdp_coating.pt"       # where no checkpoint is, whatever ships
+    monkeypatch.setattr(srdp_mod, "default_checkpoint_path", lambda policy, task: path)
     for name in ABLATIONS:
         with pytest.raises(PolicyLoadError) as err:
             make_policy(name, None, "coating", None)
         assert str(path) in str(err.value) and "python -m srdp_bench.train --policy srdp" in str(err.value)
+
+
+def test_chunk_timing_counts_guidance_and_projection_only_in_process_stages(trained):
+    run, _ = trained
+    pol = SRDPPolicy.from_payload(run.payload("export"), None, task="coating")
+    obs = _obs_hist(run, 2)
+    pol.filter.posterior = torch.nn.functional.one_hot(torch.tensor([1, 2]), 5).float()
+    pol.predict_chunk(obs)
+    t = pol.chunk_timing
+    k_c, steps = pol.constraints.k_c, pol.model.core.scheduler.timesteps(pol.cfg.num_inference_steps)
+    assert t["projection_calls"] == sum(1 for k in steps if k <= k_c) > 0
+    assert t["guidance_calls"] == sum(1 for k in steps if k > k_c) > 0
+    assert t["projection_s"] > 0 and t["guidance_s"] > 0
+    pol.filter.posterior = torch.nn.functional.one_hot(torch.tensor([0, 3]), 5).float()
+    pol.predict_chunk(obs)
+    assert pol.chunk_timing["projection_calls"] == pol.chunk_timing["guidance_calls"] == 0
+
+
+def test_stage_accuracy_scores_the_online_filter_against_the_labels(trained, demos):
+    from srdp_bench.dataset import DemoDataset
+    from srdp_bench.srdp.stage_accuracy import stage_accuracy
+
+    run, _ = trained
+    pol = SRDPPolicy.from_payload(run.payload("export"), None, task="coating")
+    ds = DemoDataset(demos)
+    names = [f"s{i}" for i in range(5)]
+    rep = stage_accuracy(pol, ds, 5, names)
+    assert rep["steps"] == int((ds.lengths + 1).sum())
+    for key in ("filtered", "network"):
+        conf = torch.tensor(rep[key]["confusion"])
+        assert int(conf.sum()) == rep["steps"]
+        assert math.isclose(rep[key]["accuracy"], float(conf.diag().sum()) / rep["steps"], abs_tol=1e-4)
+    # an oracle filter that reports the true label is scored 1.0 with no switch delay
+    labels = iter(ds.stage.clamp(max=4).tolist())
+    pol.observe_stage = lambda o: torch.nn.functional.one_hot(torch.tensor([next(labels)]), 5).float()
+    rep = stage_accuracy(pol, ds, 5, names)
+    assert rep["filtered"]["accuracy"] == 1.0
+    assert rep["switch_delay_steps"]["missed"] == 0 and rep["switch_delay_steps"]["max"] == 0
+    assert rep["switch_delay_steps"]["changes"] > 0

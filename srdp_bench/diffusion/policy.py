@@ -58,8 +58,10 @@ def check_env_compat(payload: dict, env, source: str) -> None:
     if facts["obs_shape"] is not None and tuple(payload["obs_shape"]) != facts["obs_shape"]:
         raise PolicyLoadError(f"checkpoint {source} expects observations of shape {tuple(payload['obs_shape'])}, "
                               f"the env gives {facts['obs_shape']}")
-    if facts["action_dim"] is not None and int(payload["action_dim"]) != facts["action_dim"]:
-        raise PolicyLoadError(f"checkpoint {source} predicts {payload['action_dim']}-d actions, "
+    # a method whose model-side action is not the env's (ACP) records the env's size in method_config
+    env_dim = int((payload.get("method_config") or {}).get("env_action_dim", payload["action_dim"]))
+    if facts["action_dim"] is not None and env_dim != facts["action_dim"]:
+        raise PolicyLoadError(f"checkpoint {source} predicts {env_dim}-d actions, "
                               f"the env takes {facts['action_dim']}")
     have, want = facts["task_version"], meta.get("task_version")
     if have and want and have != want:
