@@ -60,7 +60,8 @@ from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
 from srdp_bench.policies import PolicyLoadError, register_policy
-from srdp_bench.srdp.constraints import ActionLayout, ChunkProjector, ConstraintConfig, guidance_step, project_actions
+from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, ConstraintConfig, GuidancePlan, guidance_step,
+                                         project_actions)
 from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, transition_loss,
                                          transition_matrix)
 from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
@@ -275,20 +276,24 @@ class SRDPPolicy(DiffusionPolicy):
         e = self.model.condition(post, active=self.components["stage"])
         cc, norm, table, layout = self.constraints, self.normalizers["action"], self.table, self.layout
         prev = self._prev_link(stage, B)
-        constrained = bool(self.table.gather(stage)["is_process"].any()) and (cc.use_roughness or cc.use_feasibility)
+        rows = table.gather(stage)
+        constrained = bool(rows["is_process"].any()) and (cc.use_roughness or cc.use_feasibility)
         guide = project = None
         timing = dict(guidance_s=0.0, projection_s=0.0, guidance_calls=0, projection_calls=0)
         if constrained:
+            plan = GuidancePlan(stage, table, cc, B, cc.horizon, prev, rows)
+
             def guide(k, x, x0):
                 t0 = time.perf_counter()
-                out = guidance_step(x, norm, stage, table, cc, prev, layout)[0]
+                out = guidance_step(x, norm, stage, table, cc, prev, layout, with_info=False, plan=plan)[0]
                 timing["guidance_s"] += time.perf_counter() - t0
                 timing["guidance_calls"] += 1
                 return out
 
             def project(k, x, x0):
                 t0 = time.perf_counter()
-                out, res = project_actions(x, norm, stage, table, self.projector, prev, layout)
+                out, res = project_actions(x, norm, stage, table, self.projector, prev, layout,
+                                           relaxed_only=not cc.full_projection(k))
                 timing["projection_s"] += time.perf_counter() - t0
                 timing["projection_calls"] += 1
                 self.last_projection = res

@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from srdp_bench.process_model import CalibratedLaw, ProcessModel
-from srdp_bench.srdp.constraints import (ActionLayout, ConstraintConfig, constraint_energies, grad_to_normalised,
-                                         guidance_step, predicted_log_ra)
+from srdp_bench.srdp.constraints import (ActionLayout, ConstraintConfig, constraint_energies, energy_gradients,
+                                         grad_to_normalised, guidance_step, predicted_log_ra)
 from srdp_bench.tasks.task_config import load_task_config
 
 LAY = ActionLayout()
@@ -186,3 +186,26 @@ def test_guidance_with_the_diffusion_core_normaliser(table):
     x2, _ = guidance_step(x, norm, idx, t32, cfg)
     after = constraint_energies(*_fv(norm, x2), idx, t32, cfg).E_R
     assert x2.dtype == torch.float32 and bool((after < before).all())
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), linked=st.booleans(), terms=st.sampled_from(["both", "rough", "feas"]))
+def test_closed_form_gradients_equal_autograd_through_the_energies(table, seed, linked, terms):
+    cfg = ConstraintConfig(gamma_R=0.3, gamma_P=0.1, use_roughness=terms != "feas", use_feasibility=terms != "rough",
+                           weights=tuple(1.0 + 0.1 * i for i in range(16)))
+    norm = Affine()
+    x = _sample(seed, B=6, lo=-1.4, hi=1.4)              # out of the bands and big jumps included
+    idx = torch.tensor([0, 1, 2, 1, 2, 4])               # process and non-process stages mixed
+    g = torch.Generator().manual_seed(seed)
+    prev = torch.stack([8 + 20 * torch.rand(6, generator=g, dtype=torch.float64),
+                        0.01 + 0.05 * torch.rand(6, generator=g, dtype=torch.float64)], -1)
+    if not linked:
+        prev[::2] = float("nan")                          # some chunks unlinked
+    F, v = (t.detach().requires_grad_(True) for t in _fv(norm, x))
+    en = constraint_energies(F, v, idx, table, cfg, prev)
+    total = cfg.gamma_R * en.E_R.sum() * cfg.use_roughness + cfg.gamma_P * en.E_P.sum() * cfg.use_feasibility
+    want_F, want_v = torch.autograd.grad(total, (F, v), allow_unused=True)
+    got_F, got_v = energy_gradients(F.detach(), v.detach(), idx, table, cfg, prev)
+    torch.testing.assert_close(got_F, want_F if want_F is not None else torch.zeros_like(got_F))
+    torch.testing.assert_close(got_v, want_v if want_v is not None else torch.zeros_like(got_v))
+    assert float(got_F[0].abs().max()) == 0.0 and float(got_F[5].abs().max()) == 0.0   # non-process rows

@@ -332,6 +332,31 @@ def test_config_phases():
     cfg = ConstraintConfig(k_c=10)
     assert [k for k in (90, 84, 12, 10, 6, 0) if cfg.guided(k)] == [90, 84, 12]
     assert [k for k in (90, 84, 12, 10, 6, 0) if cfg.projected(k)] == [10, 6, 0]
+    assert [k for k in (10, 6, 0) if cfg.full_projection(k)] == [0]
+    assert all(ConstraintConfig(rate_projection="every").full_projection(k) for k in (10, 6, 0))
+    with pytest.raises(ValueError, match="rate_projection"):
+        ConstraintConfig(rate_projection="sometimes")
+
+
+def test_relaxed_projection_meets_bands_and_strip_without_a_qp(coating_table):
+    cfg = ConstraintConfig()
+    g = torch.Generator().manual_seed(5)
+    F = 4 + 25 * torch.rand(2, 16, generator=g, dtype=torch.float64)          # jumps far above the rate limit
+    v = 0.005 + 0.06 * torch.rand(2, 16, generator=g, dtype=torch.float64)
+    prev = torch.tensor([[10.0, 0.03], [10.0, 0.03]], dtype=torch.float64)
+    stage = torch.tensor([1, 2])
+    proj = ChunkProjector(cfg)
+    relaxed = proj(F, v, stage, coating_table, prev, relaxed_only=True)
+    full = proj(F, v, stage, coating_table, prev)
+    assert int(relaxed.iterations.sum()) == 0 and int(full.iterations.sum()) > 0
+    assert not relaxed.infeasible.any() and not full.infeasible.any()
+    for res in (relaxed, full):
+        log_ra = coating_table.log_C_bar[stage, None] + coating_table.alpha * torch.log(res.F / 10.0) \
+            + coating_table.gamma * torch.log(res.v / 0.04)
+        assert float(log_ra.abs().max()) <= cfg.tolerance_scale * 0.22 + 1e-6
+    dF = coating_table.dF[stage, None]
+    assert bool((relaxed.F.diff(dim=1).abs() > dF + 1e-6).any())              # rates are not part of it
+    assert bool((full.F.diff(dim=1).abs() <= dF + 1e-6).all())
 
 
 def test_action_layout_matches_the_env():

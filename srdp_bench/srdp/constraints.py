@@ -60,6 +60,7 @@ Every result is checked against the exact constraints in physical units (``viola
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal, Protocol
@@ -141,6 +142,11 @@ class ConstraintConfig:
     "qpsolvers": ``qpsolvers.solve_qp(..., solver="osqp")`` per QP (reference; sets up every time)."""
     osqp_eps: float = 1e-6
     """OSQP eps_abs = eps_rel (with solution polishing on)."""
+    rate_projection: Literal["last", "every"] = "last"
+    """Where the projection enforces the rate limits: "last" = only at the last projected denoising
+    step (k = 0), whose output is what executes; the earlier projected steps (0 < k <= k_c) use the
+    closed-form projection onto bands ∩ roughness strip (no QP). "every" = the full projection onto
+    Omega at every projected step (about twice the projection time for k_c = 10)."""
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -176,6 +182,12 @@ class ConstraintConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.backend not in ("osqp", "qpsolvers"):
             raise ValueError(f"backend must be 'osqp' or 'qpsolvers', got {self.backend!r}")
+        if self.rate_projection not in ("last", "every"):
+            raise ValueError(f"rate_projection must be 'last' or 'every', got {self.rate_projection!r}")
+
+    def full_projection(self, k: int) -> bool:
+        """Whether the projection at training-scale timestep k (<= k_c) includes the rate rows."""
+        return self.rate_projection == "every" or k == 0
 
     def guided(self, k: int) -> bool:
         """Whether training-scale timestep k gets the gradient guidance."""
@@ -281,26 +293,121 @@ class GuidanceInfo:
     max_change: float
 
 
+class GuidancePlan:
+    """The guidance objective ``G = gamma_R E_R + gamma_P E_P`` of :func:`constraint_energies`
+    (disabled terms dropped) with its closed-form gradient, for one batch of chunks.
+
+    Built once per sampled chunk (stage rows, the link to the last executed step, the weights);
+    :meth:`gradients` then runs at every guided denoising step. It works in numpy float64 on the
+    (B, H) force and feed columns only: for 16-step chunks the per-op overhead of torch (and of an
+    autograd graph) costs more than the arithmetic. The derivatives equal autograd's through
+    :func:`constraint_energies` (tested). Per term, with ``s_F = F_max - F_min`` (1 outside process
+    stages, whose rows get zero gradient):
+
+    * E_R: ``2 w_t e_t alpha / F_t`` (and ``gamma / v_t``), ``e_t`` the log-Ra error, 0 below the log floor;
+    * E_B: ``2 (relu(F - F_max) - relu(F_min - F)) / s_F^2``;
+    * E_D: ``r_t - r_{t+1}`` with ``r_t = 2 first_t relu(|d_t| - dF) sign(d_t) / s_F^2``,
+      ``d_t = F_t - F_{t-1}``: F_t is the current value of step t and the previous value of t + 1.
+    """
+
+    def __init__(self, stage_idx: torch.Tensor, table: StageTable, cfg: ConstraintConfig, B: int, H: int,
+                 prev: torch.Tensor | None = None, rows: dict[str, torch.Tensor] | None = None):
+        rows = table.gather(stage_idx) if rows is None else rows
+        col = {k: t.detach().cpu().double().numpy().reshape(B, 1) for k, t in rows.items() if k != "is_process"}
+        self.mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1)
+        self.alpha, self.gamma = float(table.alpha), float(table.gamma)
+        self.rough = bool(cfg.use_roughness and cfg.gamma_R)
+        self.feas = bool(cfg.use_feasibility and cfg.gamma_P)
+        if self.rough:
+            w = np.ones(H) if cfg.weights is None else np.asarray(cfg.weights, dtype=float)
+            self.c_R = 2.0 * cfg.gamma_R * w                            # (H,)
+            self.err0 = col["log_C_bar"] - self.alpha * math.log(table.F_ref) - self.gamma * math.log(table.v_ref) \
+                - col["log_target"]                                      # (B, 1)
+        if self.feas:
+            p = _prev_tensor(prev, B, torch.zeros(1, dtype=torch.float64)).detach().cpu().double().numpy()
+            self.linked = np.isfinite(p).all(-1, keepdims=True)         # (B, 1)
+            self.prev = np.where(self.linked, p, 0.0)                   # (B, 2)
+            self.first = np.ones((B, H))
+            self.first[:, :1] = self.linked
+            sF = np.where(self.mask, col["F_max"] - col["F_min"], 1.0)
+            sv = np.where(self.mask, col["v_max"] - col["v_min"], 1.0)
+            self.k_F, self.k_v = 2.0 * cfg.gamma_P / sF**2, 2.0 * cfg.gamma_P / sv**2
+            self.F_lo, self.F_hi, self.dF = col["F_min"], col["F_max"], col["dF"]
+            self.v_lo, self.v_hi, self.dv = col["v_min"], col["v_max"], col["dv"]
+
+    def affine(self, normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, half) of the normaliser's F and v columns, ``phys = lo + (x + 1) half`` (cached per normaliser)."""
+        key = (id(normaliser), layout, A)
+        if getattr(self, "_affine_key", None) != key:
+            cols = [layout.force, layout.feed]
+            lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
+            half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
+            self._affine_key, self._affine = key, (lo, half)
+        return self._affine
+
+    def _feasibility(self, x, x_prev0, lo, hi, step, k):
+        bound = np.maximum(x - hi, 0.0) - np.maximum(lo - x, 0.0)
+        prev_seq = np.concatenate([np.where(self.linked, x_prev0, x[:, :1]), x[:, :-1]], axis=1)
+        d = x - prev_seq
+        r = self.first * np.maximum(np.abs(d) - step, 0.0) * np.sign(d)
+        r[:, :-1] -= r[:, 1:]
+        return k * (bound + r)
+
+    def gradients(self, F: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dG/dF, dG/dv), each (B, H), at physical F, v (B, H) (numpy float64)."""
+        gF, gv = np.zeros_like(F), np.zeros_like(v)
+        if self.rough:
+            Fc, vc = np.maximum(F, LOG_FLOOR), np.maximum(v, LOG_FLOOR)
+            c = self.c_R * (self.err0 + self.alpha * np.log(Fc) + self.gamma * np.log(vc))
+            gF += np.where(F >= LOG_FLOOR, c * self.alpha / Fc, 0.0)
+            gv += np.where(v >= LOG_FLOOR, c * self.gamma / vc, 0.0)
+        if self.feas:
+            gF += self._feasibility(F, self.prev[:, :1], self.F_lo, self.F_hi, self.dF, self.k_F)
+            gv += self._feasibility(v, self.prev[:, 1:], self.v_lo, self.v_hi, self.dv, self.k_v)
+        return np.where(self.mask, gF, 0.0), np.where(self.mask, gv, 0.0)
+
+
+def energy_gradients(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
+                     cfg: ConstraintConfig, prev: torch.Tensor | None = None,
+                     rows: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed-form (dG/dF, dG/dv) (B, H) of the guidance objective (:class:`GuidancePlan`) as tensors like F."""
+    plan = GuidancePlan(stage_idx, table, cfg, F.shape[0], F.shape[1], prev, rows)
+    gF, gv = plan.gradients(F.detach().cpu().double().numpy(), v.detach().cpu().double().numpy())
+    return torch.as_tensor(gF).to(F), torch.as_tensor(gv).to(v)
+
+
 def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
                   cfg: ConstraintConfig, prev: torch.Tensor | None = None, layout: ActionLayout = ActionLayout(),
-                  scale: float = 1.0) -> tuple[torch.Tensor, GuidanceInfo]:
+                  scale: float = 1.0, rows: dict[str, torch.Tensor] | None = None, with_info: bool = True,
+                  plan: GuidancePlan | None = None) -> tuple[torch.Tensor, GuidanceInfo | None]:
     """One guidance update of the normalised chunk x (B, H, A):
     ``x - scale * (gamma_R dE_R/dx + gamma_P dE_P/dx)`` (each element's change clamped to
-    ``max_guidance_step``). Only the F and v columns change; x is not modified in place.
-    Works under ``torch.no_grad`` (it enables grad itself)."""
-    with torch.enable_grad():
-        xg = x.detach().requires_grad_(True)
-        phys = normaliser.unnormalize(xg)
-        en = constraint_energies(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, cfg, prev)
-        total = cfg.gamma_R * en.E_R.sum() * cfg.use_roughness + cfg.gamma_P * en.E_P.sum() * cfg.use_feasibility
-        if not total.requires_grad:
-            return x.clone(), GuidanceInfo(_detach(en), 0.0)
-        (g,) = torch.autograd.grad(total, xg)
-    delta = -scale * g
-    if cfg.max_guidance_step is not None:
-        delta = delta.clamp(-cfg.max_guidance_step, cfg.max_guidance_step)
-    delta = torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
-    return x + delta, GuidanceInfo(_detach(en), float(delta.abs().max()) if delta.numel() else 0.0)
+    ``max_guidance_step``). Only the F and v columns change; x is not modified in place. Gradients
+    are :class:`GuidancePlan`'s closed form (pass ``plan`` to reuse one across the steps of a
+    chunk), chained through the (affine) normaliser. ``with_info=False`` skips the energies report
+    (the sampler does not read it) and returns None in its place."""
+    B, H, A = x.shape
+    plan = plan or GuidancePlan(stage_idx, table, cfg, B, H, prev, rows)
+    f, fv = layout.force, layout.feed
+    lo, half = plan.affine(normaliser, layout, A)           # phys = lo + (x + 1) * half, per column
+    xs = x.detach().cpu()
+    F = lo[0] + (xs[..., f].double().numpy() + 1.0) * half[0]
+    v = lo[1] + (xs[..., fv].double().numpy() + 1.0) * half[1]
+    gF, gv = plan.gradients(F, v)
+    steps = []
+    for g, h in ((gF, half[0]), (gv, half[1])):
+        d = -scale * h * g
+        if cfg.max_guidance_step is not None:
+            d = np.clip(d, -cfg.max_guidance_step, cfg.max_guidance_step)
+        steps.append(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0))
+    out = x.clone()
+    out[..., f] += torch.from_numpy(steps[0]).to(x)
+    out[..., fv] += torch.from_numpy(steps[1]).to(x)
+    if not with_info:
+        return out, None
+    phys = normaliser.unnormalize(x)
+    en = constraint_energies(phys[..., f], phys[..., fv], stage_idx, table, cfg, prev)
+    return out, GuidanceInfo(_detach(en), max(float(np.abs(d).max()) for d in steps) if x.numel() else 0.0)
 
 
 def _detach(en: Energies) -> Energies:
@@ -696,14 +803,21 @@ class ChunkProjector:
             obj_last = obj
         return y_best, it
 
-    def project_one(self, F0: np.ndarray, v0: np.ndarray, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray, bool, float, int]:
-        """Project one chunk (H,) of physical F0, v0: returns (F, v, infeasible, violation, QPs solved)."""
+    def project_one(self, F0: np.ndarray, v0: np.ndarray, p: "ChunkParams",
+                    relaxed_only: bool = False) -> tuple[np.ndarray, np.ndarray, bool, float, int]:
+        """Project one chunk (H,) of physical F0, v0: returns (F, v, infeasible, violation, QPs solved).
+        ``relaxed_only``: onto bands ∩ strip only (step 1 of the class docstring; the rate rows are
+        not part of the set, nor of the reported violation)."""
         cfg, H = self.cfg, self.H
         a0 = np.log(np.maximum(np.asarray(F0, dtype=float), LOG_FLOOR))
         b0 = np.log(np.maximum(np.asarray(v0, dtype=float), LOG_FLOOR))
         if a0.shape != (H,) or b0.shape != (H,):
             raise ValueError(f"chunk must have horizon {H}, got {a0.shape}")
         a_r, b_r = self.relaxed(a0, b0, p)
+        if relaxed_only:
+            no_rates = dataclasses.replace(p, dF=math.inf, dv=math.inf)
+            viol = exact_violation(a_r, b_r, no_rates, cfg)
+            return np.exp(a_r), np.exp(b_r), bool(viol > cfg.feas_tol), viol, 0
         if not cfg.use_feasibility or exact_violation(a_r, b_r, p, cfg, rates_only=True) <= cfg.feas_tol:
             viol = exact_violation(a_r, b_r, p, cfg)
             return np.exp(a_r), np.exp(b_r), bool(viol > cfg.feas_tol), viol, 0
@@ -729,8 +843,9 @@ class ChunkProjector:
 
     # -- a batch
     def __call__(self, F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
-                 prev: torch.Tensor | None = None) -> ProjectionResult:
-        """Project B chunks (B, H) of physical F, v; chunks of non-process stages come back unchanged."""
+                 prev: torch.Tensor | None = None, relaxed_only: bool = False) -> ProjectionResult:
+        """Project B chunks (B, H) of physical F, v; chunks of non-process stages come back unchanged
+        (``relaxed_only``: see :meth:`project_one`)."""
         if F.shape != v.shape or F.dim() != 2 or F.shape[1] != self.H:
             raise ValueError(f"F and v must be (B, {self.H}), got {tuple(F.shape)} and {tuple(v.shape)}")
         B = F.shape[0]
@@ -753,7 +868,7 @@ class ChunkProjector:
                             v_min=float(rows["v_min"][i]), v_max=float(rows["v_max"][i]),
                             dF=float(rows["dF"][i]), dv=float(rows["dv"][i]),
                             F_prev=float(pv[i, 0]), v_prev=float(pv[i, 1]))
-            outF[i], outv[i], infeasible[i], viol[i], iters[i] = self.project_one(Fn[i], vn[i], p)
+            outF[i], outv[i], infeasible[i], viol[i], iters[i] = self.project_one(Fn[i], vn[i], p, relaxed_only)
         like = dict(dtype=F.dtype, device=F.device)
         return ProjectionResult(F=torch.as_tensor(outF, **like), v=torch.as_tensor(outv, **like),
                                 infeasible=torch.as_tensor(infeasible, device=F.device),
@@ -776,11 +891,11 @@ def project_chunk(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, tab
 
 def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
                     projector: ChunkProjector, prev: torch.Tensor | None = None,
-                    layout: ActionLayout = ActionLayout()) -> tuple[torch.Tensor, ProjectionResult]:
+                    layout: ActionLayout = ActionLayout(), relaxed_only: bool = False) -> tuple[torch.Tensor, ProjectionResult]:
     """Project the F, v columns of a normalised chunk x (B, H, A) and write them back normalised
-    (other columns untouched; x is not modified in place)."""
+    (other columns untouched; x is not modified in place; ``relaxed_only``: bands ∩ strip only)."""
     phys = normaliser.unnormalize(x)
-    res = projector(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, prev)
+    res = projector(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, prev, relaxed_only)
     phys = phys.clone()
     phys[..., layout.force], phys[..., layout.feed] = res.F.to(phys), res.v.to(phys)
     out = x.clone()
