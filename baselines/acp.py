@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
+from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.codec import axis_angle_to_matrix
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
@@ -277,9 +277,5 @@ def load_acp(env, path: Path) -> ACPPolicy:
 
 @register_policy(NAME)
 def make_acp_policy(env, task: str, checkpoint: Path | None) -> ACPPolicy:
-    path = checkpoint if checkpoint is not None else default_checkpoint_path(NAME, task)
-    if checkpoint is None and not path.is_file():
-        raise PolicyLoadError(f"no shipped acp checkpoint for task {task!r}: looked for {path}; train one with "
-                              f"`python -m srdp_bench.train --policy acp --task {task} --export {path}` "
-                              f"or pass --checkpoint")
+    path = checkpoint_or_shipped(NAME, task, checkpoint)
     return load_acp(env, path)

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
+from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.policy import DiffusionPolicy
-from srdp_bench.policies import PolicyLoadError, register_policy
+from srdp_bench.policies import register_policy
 from srdp_bench.training import MethodTrainer, register_trainer
 
 NAME = "dp"
@@ -34,9 +34,5 @@ def load_dp(env, path: Path) -> DPPolicy:
 
 @register_policy(NAME)
 def make_dp_policy(env, task: str, checkpoint: Path | None) -> DPPolicy:
-    path = checkpoint if checkpoint is not None else default_checkpoint_path(NAME, task)
-    if checkpoint is None and not path.is_file():
-        raise PolicyLoadError(f"no shipped dp checkpoint for task {task!r}: looked for {path}; train one with "
-                              f"`python -m srdp_bench.train --policy dp --task {task} --export {path}` "
-                              f"or pass --checkpoint")
+    path = checkpoint_or_shipped(NAME, task, checkpoint)
     return load_dp(env, path)

@@ -55,7 +55,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
+from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
@@ -349,9 +349,5 @@ def load_hil(env, path: Path, task: str | None = None, **kw) -> HILPolicy:
 
 @register_policy(NAME)
 def make_hil_policy(env, task: str, checkpoint: Path | None) -> HILPolicy:
-    path = checkpoint if checkpoint is not None else default_checkpoint_path(NAME, task)
-    if checkpoint is None and not path.is_file():
-        raise PolicyLoadError(f"no shipped hil checkpoint for task {task!r}: looked for {path}; train one with "
-                              f"`python -m srdp_bench.train --policy hil --task {task} --export {path}` "
-                              f"or pass --checkpoint")
+    path = checkpoint_or_shipped(NAME, task, checkpoint)
     return load_hil(env, path, task)

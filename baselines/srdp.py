@@ -55,7 +55,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
+from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
@@ -383,12 +383,7 @@ def load_srdp(env, path: Path, task: str, variant: str = NAME, **kw) -> SRDPPoli
 
 def _factory(variant: str):
     def make(env, task: str, checkpoint: Path | None) -> SRDPPolicy:
-        path = checkpoint if checkpoint is not None else default_checkpoint_path(NAME, task)
-        if checkpoint is None and not path.is_file():
-            raise PolicyLoadError(f"no shipped srdp checkpoint for task {task!r} (used by {variant}): looked for "
-                                  f"{path}; train one with `python -m srdp_bench.train --policy srdp --task {task} "
-                                  f"--export {path}` or pass --checkpoint")
-        return load_srdp(env, path, task, variant)
+        return load_srdp(env, checkpoint_or_shipped(NAME, task, checkpoint, used_by=variant), task, variant)
     make.__name__ = f"make_{variant.replace('-', '_')}_policy"
     return make
 

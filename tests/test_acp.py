@@ -254,10 +254,11 @@ def test_checkpoint_without_or_with_wrong_env_action_dim_is_rejected(trained):
         ACPPolicy.from_payload(norule, None)
 
 
-def test_missing_default_checkpoint_names_file_and_command():
+def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
+    import srdp_bench.diffusion.checkpoint as ck
+    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
     path = default_checkpoint_path("acp", "coating")
-    if path.is_file():
-        pytest.skip("a shipped acp checkpoint exists")
+    assert path.parent == tmp_path
     with pytest.raises(PolicyLoadError) as err:
         make_policy("acp", None, "coating", None)
     assert str(path) in str(err.value) and "python -m srdp_bench.train --policy acp --task coating" in str(err.value)

@@ -309,10 +309,11 @@ def test_bad_checkpoints_raise_policy_load_error(trained, tmp_path):
         make_policy("hil", None, "coating", dp_path)
 
 
-def test_missing_default_checkpoint_names_file_and_command():
+def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
+    import srdp_bench.diffusion.checkpoint as ck
+    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
     path = default_checkpoint_path("hil", "coating")
-    if path.is_file():
-        pytest.skip("a shipped hil checkpoint exists")
+    assert path.parent == tmp_path
     with pytest.raises(PolicyLoadError) as err:
         make_policy("hil", None, "coating", None)
     assert str(path) in str(err.value) and "python -m srdp_bench.train --policy hil --task coating" in str(err.value)

@@ -225,9 +225,9 @@ def test_ablations_register_and_differ(trained):
 
 
 def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
-    import srdp_bench.baselines.srdp as srdp_mod
-    path = tmp_path / "srdp_coating.pt"       # where no checkpoint is, whatever ships
-    monkeypatch.setattr(srdp_mod, "default_checkpoint_path", lambda policy, task: path)
+    import srdp_bench.diffusion.checkpoint as ck
+    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
+    path = tmp_path / "srdp_coating.pt"
     for name in ABLATIONS:
         with pytest.raises(PolicyLoadError) as err:
             make_policy(name, None, "coating", None)

@@ -50,6 +50,21 @@ def default_checkpoint_path(policy: str, task: str) -> Path:
     return checkpoint_dir() / f"{policy}_{task}.pt"
 
 
+def checkpoint_or_shipped(policy: str, task: str, checkpoint: Path | None, used_by: str | None = None) -> Path:
+    """``checkpoint`` if given, else the shipped ``<policy>_<task>.pt``; a missing shipped file raises
+    :class:`PolicyLoadError` naming it and the command that trains it (``used_by``: the registered
+    name asking, when it is not ``policy``, e.g. an ablation sharing the checkpoint)."""
+    if checkpoint is not None:
+        return Path(checkpoint)
+    path = default_checkpoint_path(policy, task)
+    if not path.is_file():
+        who = f" (used by {used_by})" if used_by and used_by != policy else ""
+        raise PolicyLoadError(f"no shipped {policy} checkpoint for task {task!r}{who}: looked for {path}; train one "
+                              f"with `python -m srdp_bench.train --policy {policy} --task {task} --export {path}` "
+                              f"or pass --checkpoint")
+    return path
+
+
 def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
