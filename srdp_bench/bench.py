@@ -20,7 +20,11 @@ Measures, in one process:
     torch thread as in evaluation) and its training throughput (samples/s of the real training
     step over ``--train-steps`` steps after ``--train-warmup``, ``--train-threads`` threads), from
     ``--checkpoint`` or the policy's shipped checkpoint; see :mod:`srdp_bench.policy_bench`.
-    Several names are measured in the same run, one after the other. ``--skip-step`` leaves out (a).
+    Several names are measured in the same run, their latency chunks interleaved (one chunk of each
+    policy in turn, each in its own env) so that load drift hits them alike; latency is measured
+    from the entry state of ``--latency-stage`` (default: the first polishing stage, where SRDP's
+    guidance and projection run), with SRDP's guidance and projection timed separately, and every
+    policy's p50 is reported as a ratio to DP's when DP is among them. ``--skip-step`` leaves out (a).
 
 It prints a table and, with ``--json PATH``, writes every raw timing plus hardware, platform and
 library versions. Budgets are reported, not enforced: the exit status is 0 whenever it ran.
@@ -350,17 +354,20 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             record["expert"] = ex
 
     if cfg.policy:
-        from srdp_bench.policy_bench import measure_chunk_latency, measure_train_throughput
+        from srdp_bench.policy_bench import measure_chunk_latencies, measure_train_throughput
 
+        names = list(dict.fromkeys(cfg.policy))
+        print(f"policies {', '.join(names)}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} "
+              f"warm-up, interleaved chunk by chunk)")
+        lats = measure_chunk_latencies(names, cfg.task, {names[0]: cfg.checkpoint} if cfg.checkpoint else None,
+                                       chunks=cfg.chunks, warmup=cfg.chunk_warmup, seed=cfg.seed,
+                                       env_kwargs=ENV_KWARGS, stage=latency_stage(cfg))
         record["policies"] = {}
-        for name in cfg.policy:
-            print(f"policy {name}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} warm-up) "
-                  f"and training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
-            lat = measure_chunk_latency(name, cfg.task, cfg.checkpoint, chunks=cfg.chunks, warmup=cfg.chunk_warmup,
-                                        seed=cfg.seed, env_kwargs=ENV_KWARGS, stage=latency_stage(cfg))
+        for name in names:
+            print(f"policy {name}: training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
             thr = measure_train_throughput(name, cfg.task, cfg.checkpoint, steps=cfg.train_steps,
                                            warmup=cfg.train_warmup, threads=cfg.train_threads)
-            record["policies"][name] = {"chunk_latency": lat, "train_throughput": thr}
+            record["policies"][name] = {"chunk_latency": lats[name], "train_throughput": thr}
 
     # ---- table ----
     if "step" in record:

@@ -39,76 +39,111 @@ def _stats_ms(xs: list[float]) -> dict[str, float]:
             "mean_ms": 1e3 * statistics.fmean(xs), "max_ms": 1e3 * max(xs), "n": len(xs)}
 
 
+class _ChunkTimer:
+    """One policy driving its own env: :meth:`next_chunk` steps it (untimed env steps, timed ``act``
+    calls) up to and including the next ``act`` that predicts a chunk, and records the timings."""
+
+    def __init__(self, policy_name: str, task: str, checkpoint: Path | None, seed: int, env_kwargs: dict,
+                 stage: str | None):
+        import gymnasium as gym
+
+        import srdp_bench.tasks  # noqa: F401  (registers the envs)
+        from srdp_bench.policies import make_policy
+        from srdp_bench.tasks import TASK_ENV_IDS
+
+        self.name, self.seed = policy_name, seed
+        self.env = gym.make(TASK_ENV_IDS[task], **env_kwargs)
+        self.policy = make_policy(policy_name, self.env, task, checkpoint)
+        if not hasattr(self.policy, "queue"):
+            self.env.close()
+            raise ValueError(f"policy {policy_name!r} does not predict action chunks")
+        self.stage_idx = None
+        if stage is not None:
+            names = list(self.env.unwrapped.cfg.stage_names)
+            if stage not in names:
+                self.env.close()
+                raise ValueError(f"unknown stage {stage!r} for task {task!r}; valid: {', '.join(names)}")
+            self.stage_idx = names.index(stage)
+        self.chunks: list[float] = []
+        self.acts: list[float] = []
+        self.parts: dict[str, list[float]] = {}
+        self.steps = 0
+        self.obs = self._start(seed)
+
+    def _start(self, reset_seed: int):
+        obs, _ = self.env.reset(seed=reset_seed)
+        if self.stage_idx is not None:
+            self.env.unwrapped.skip_to_stage(self.stage_idx)
+            obs = self.env.unwrapped.get_obs()
+        self.policy.reset(seed=reset_seed)
+        return obs
+
+    def next_chunk(self, record: bool) -> None:
+        while True:
+            new_chunk = self.policy.queue.empty
+            t0 = time.perf_counter()
+            action = self.policy.act(self.obs)
+            dt = time.perf_counter() - t0
+            if record:
+                self.acts.append(dt)
+                if new_chunk:
+                    self.chunks.append(dt)
+                    for k, v in (getattr(self.policy, "chunk_timing", None) or {}).items():
+                        if k.endswith("_s"):
+                            self.parts.setdefault(k[:-2], []).append(float(v))
+            self.obs, _, term, trunc, _ = self.env.step(action)
+            self.steps += 1
+            if bool(term.any()) or bool(trunc.any()):
+                self.obs = self._start(self.seed + self.steps)
+            if new_chunk:
+                return
+
+    def result(self, task: str, checkpoint: Path | None, stage: str | None, threads: int, warmup: int) -> dict[str, Any]:
+        cfg = getattr(self.policy, "cfg", None)
+        out = {"policy": self.name, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
+               "stage": stage, "threads": threads, "warmup_chunks": warmup, "env_steps": self.steps,
+               **_stats_ms(self.chunks), "per_step_ms": 1e3 * statistics.fmean(self.acts), "chunk_s": self.chunks,
+               "parts": {k: _stats_ms(v) for k, v in self.parts.items()}}
+        if cfg is not None:
+            out.update(sampler=cfg.sampler, inference_steps=cfg.num_inference_steps,
+                       action_horizon=cfg.action_horizon, pred_horizon=cfg.pred_horizon)
+        return out
+
+
+def measure_chunk_latencies(policy_names: list[str], task: str, checkpoints: dict[str, Path] | None = None, *,
+                            chunks: int = 50, warmup: int = 5, seed: int = 0, threads: int = 1,
+                            env_kwargs: dict | None = None, stage: str | None = None) -> dict[str, dict[str, Any]]:
+    """:func:`measure_chunk_latency` for several policies at once, interleaved chunk by chunk
+    (A, B, C, A, B, C, ...; each policy in its own env), so that drifts in machine load hit every
+    policy alike and their ratios are comparable. Returns ``{name: result}``."""
+    if chunks < 1 or warmup < 0:
+        raise ValueError("need chunks >= 1 and warmup >= 0")
+    checkpoints = checkpoints or {}
+    kw = env_kwargs or dict(obs_mode="state", sim_backend="physx_cpu", render_backend="none")
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    timers: list[_ChunkTimer] = []
+    try:
+        for name in policy_names:
+            timers.append(_ChunkTimer(name, task, checkpoints.get(name), seed, kw, stage))
+        with torch.inference_mode():
+            for i in range(warmup + chunks):
+                for t in timers:
+                    t.next_chunk(record=i >= warmup)
+    finally:
+        for t in timers:
+            t.env.close()
+        torch.set_num_threads(old_threads)
+    return {t.name: t.result(task, checkpoints.get(t.name), stage, threads, warmup) for t in timers}
+
+
 def measure_chunk_latency(policy_name: str, task: str, checkpoint: Path | None = None, *, chunks: int = 50,
                           warmup: int = 5, seed: int = 0, threads: int = 1, env_kwargs: dict | None = None,
                           stage: str | None = None) -> dict[str, Any]:
-    import gymnasium as gym
-
-    import srdp_bench.tasks  # noqa: F401  (registers the envs)
-    from srdp_bench.policies import make_policy
-    from srdp_bench.tasks import TASK_ENV_IDS
-
-    if chunks < 1 or warmup < 0:
-        raise ValueError("need chunks >= 1 and warmup >= 0")
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    kw = env_kwargs or dict(obs_mode="state", sim_backend="physx_cpu", render_backend="none")
-    env = gym.make(TASK_ENV_IDS[task], **kw)
-    try:
-        policy = make_policy(policy_name, env, task, checkpoint)
-        if not hasattr(policy, "queue"):
-            raise ValueError(f"policy {policy_name!r} does not predict action chunks")
-        stage_idx = None
-        if stage is not None:
-            names = list(env.unwrapped.cfg.stage_names)
-            if stage not in names:
-                raise ValueError(f"unknown stage {stage!r} for task {task!r}; valid: {', '.join(names)}")
-            stage_idx = names.index(stage)
-
-        def start(reset_seed):
-            o, _ = env.reset(seed=reset_seed)
-            if stage_idx is not None:
-                env.unwrapped.skip_to_stage(stage_idx)
-                o = env.unwrapped.get_obs()
-            policy.reset(seed=reset_seed)
-            return o
-
-        obs = start(seed)
-        times: list[float] = []
-        parts: dict[str, list[float]] = {}
-        all_acts: list[float] = []
-        steps = 0
-        with torch.inference_mode():
-            while len(times) < warmup + chunks:
-                new_chunk = policy.queue.empty
-                t0 = time.perf_counter()
-                action = policy.act(obs)
-                dt = time.perf_counter() - t0
-                if len(times) >= warmup:
-                    all_acts.append(dt)
-                if new_chunk:
-                    if len(times) >= warmup:
-                        for k, v in (getattr(policy, "chunk_timing", None) or {}).items():
-                            if k.endswith("_s"):
-                                parts.setdefault(k[:-2], []).append(float(v))
-                    times.append(dt)
-                obs, _, term, trunc, _ = env.step(action)
-                steps += 1
-                if bool(term.any()) or bool(trunc.any()):
-                    obs = start(seed + steps)
-    finally:
-        env.close()
-        torch.set_num_threads(old_threads)
-    timed = times[warmup:]
-    cfg = getattr(policy, "cfg", None)
-    out = {"policy": policy_name, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
-           "stage": stage, "threads": threads, "warmup_chunks": warmup, "env_steps": steps, **_stats_ms(timed),
-           "per_step_ms": 1e3 * statistics.fmean(all_acts), "chunk_s": timed,
-           "parts": {k: _stats_ms(v) for k, v in parts.items()}}
-    if cfg is not None:
-        out.update(sampler=cfg.sampler, inference_steps=cfg.num_inference_steps, action_horizon=cfg.action_horizon,
-                   pred_horizon=cfg.pred_horizon)
-    return out
+    """One policy's chunk latency (see the module docstring)."""
+    return measure_chunk_latencies([policy_name], task, {policy_name: checkpoint} if checkpoint else None,
+                                   chunks=chunks, warmup=warmup, seed=seed, threads=threads,
+                                   env_kwargs=env_kwargs, stage=stage)[policy_name]
 
 
 def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | None = None, *,

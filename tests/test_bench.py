@@ -26,3 +26,14 @@ def test_chunk_latency_runs_in_the_requested_stage_and_rejects_unknown_ones():
     assert out["parts"] == {}                              # DP reports no hook timings
     with pytest.raises(ValueError, match="valid: auxiliary_stabilisation"):
         measure_chunk_latency("dp", "coating", chunks=1, warmup=0, stage="buffing")
+
+
+def test_several_policies_are_timed_interleaved_in_their_own_envs(monkeypatch):
+    import srdp_bench.policy_bench as pb
+
+    order = []
+    real = pb._ChunkTimer.next_chunk
+    monkeypatch.setattr(pb._ChunkTimer, "next_chunk", lambda self, record: (order.append(self.name), real(self, record)))
+    out = pb.measure_chunk_latencies(["dp", "acp"], "coating", chunks=2, warmup=1)
+    assert order == ["dp", "acp"] * 3
+    assert {k: v["n"] for k, v in out.items()} == {"dp": 2, "acp": 2}
