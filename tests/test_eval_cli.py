@@ -86,10 +86,13 @@ def assert_png(path: Path, min_bytes: int = 8000):
     assert img[..., :3].std() > 0.02          # not a blank canvas
 
 
-def test_unknown_names_exit_2_and_list_the_valid_ones(proto, tmp_path, capsys):
+def test_unknown_names_exit_2_and_list_the_valid_ones(proto, tmp_path, capsys, monkeypatch):
+    import srdp_bench.diffusion.checkpoint as ck
     out = str(tmp_path / "x")
-    assert main(["--out", out, "--no-progress"]) == 2          # default policy srdp: no checkpoint ships yet
+    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path / "none")   # as if no checkpoint shipped
+    assert main(["--out", out, "--no-progress"]) == 2          # the default policy is srdp
     assert "srdp_coating.pt" in capsys.readouterr().err
+    monkeypatch.undo()
     assert main(["--policy", "nope", "--out", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "unknown policy 'nope'; valid:" in err and "expert" in err and "test-hold" in err

@@ -4,14 +4,22 @@ all together inside the size budget, each recording the command-line config it w
 import pytest
 
 from srdp_bench.diffusion.checkpoint import checkpoint_dir, default_checkpoint_path, load_checkpoint
-from srdp_bench.policies import available_policies, make_policy
+import srdp_bench.baselines  # noqa: F401  (registers the built-in policies)
+from srdp_bench import policies
+from srdp_bench.policies import make_policy
 from srdp_bench.tasks import TASK_ENV_IDS
 
 BUDGET_BYTES = 40 * 1000 * 1000
 NO_CHECKPOINT = {"expert"}
 #: registered name -> the checkpoint it loads (the SRDP ablations share SRDP's)
 SHARED = {"srdp-no-stage": "srdp", "srdp-no-rough": "srdp", "srdp-no-feas": "srdp"}
-LEARNED = sorted(set(available_policies()) - NO_CHECKPOINT)
+#: the built-in policies (registered by srdp_bench.baselines; other tests register throwaway ones)
+BUILT_IN = sorted(n for n, f in policies._REGISTRY.items() if f.__module__.startswith("srdp_bench.baselines."))
+LEARNED = sorted(set(BUILT_IN) - NO_CHECKPOINT)
+
+
+def test_the_built_in_methods_are_all_covered():
+    assert {"dp", "srdp", "hil", "acp", "bc-mlp"} <= set(LEARNED)
 
 
 def test_all_shipped_checkpoints_fit_the_budget():
