@@ -10,17 +10,16 @@ import numpy as np
 import pytest
 import torch
 
+from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import DemoDataset, write_synthetic_demos
 from srdp_bench.diffusion.checkpoint import default_checkpoint_path, save_checkpoint
-from srdp_bench.diffusion.model import DiffusionConfig
 from srdp_bench.policies import PolicyLoadError, available_policies, make_policy
-from srdp_bench.training import Run, available_trainers, get_trainer
+from srdp_bench.training import available_trainers, get_trainer
 
 from srdp_bench.baselines.acp import (ACPPolicy, ACPTrainConfig, StiffnessRule, acp_labels, acp_to_env,
                                       admittance_force, stiffness_from_force, tool_axis)
 
 torch.set_num_threads(1)
-TINY_MODEL = DiffusionConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16)
 DOWN = torch.tensor([math.pi, 0.0, 0.0])   # rotation by pi about x: tool z axis = world -z
 
 
@@ -166,19 +165,12 @@ def demos(tmp_path_factory):
 
 
 def make_cfg(demos, tmp_path, **kw):
-    base = dict(policy="acp", task="coating", demos=(demos,), out=tmp_path / "run", batch_size=16, warmup_steps=2,
-                num_threads=1, progress=False, lr=3e-3, ship_dtype="float32", model=TINY_MODEL, steps=6)
-    return ACPTrainConfig(**{**base, **kw})
+    return tiny_config(ACPTrainConfig, "acp", demos, tmp_path, **{"steps": 6, **kw})
 
 
 @pytest.fixture(scope="module")
 def trained(demos, tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = make_cfg(demos, tmp_path_factory.mktemp("train"))
-    run = Run(cfg, get_trainer("acp"), log=lambda *_: None)
-    for _ in range(cfg.steps):
-        run.train_step()
-    return run
+    return tiny_run(make_cfg(demos, tmp_path_factory.mktemp("train")))[0]
 
 
 def test_registered():

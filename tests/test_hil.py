@@ -6,16 +6,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import write_synthetic_demos
 from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint, save_checkpoint
 from srdp_bench.diffusion.model import DiffusionConfig
 from srdp_bench.policies import PolicyLoadError, available_policies, make_policy
 from srdp_bench.train import main as train_main
-from srdp_bench.training import Run, available_trainers, get_trainer
+from srdp_bench.training import available_trainers, get_trainer
 
 from srdp_bench.baselines.hil import HILModel, HILPolicy, HILTrainConfig, StageSwitch, prev_stage_input
 
-TINY_MODEL = DiffusionConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16)
 S = 5  # the coating task's stages
 TINY_ARGS = ["--model.down-dims", "16", "32", "--model.n-groups", "4", "--model.step-embed-dim", "16",
              "--batch-size", "16", "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--log-every", "2",
@@ -43,18 +43,12 @@ def demos(tmp_path_factory):
 
 
 def make_cfg(demos, tmp_path, **kw):
-    base = dict(policy="hil", task="coating", demos=(demos,), out=tmp_path / "run", batch_size=16, warmup_steps=2,
-                num_threads=1, progress=False, lr=3e-3, ship_dtype="float32", model=TINY_MODEL, stage_history=6)
-    return HILTrainConfig(**{**base, **kw})
+    return tiny_config(HILTrainConfig, "hil", demos, tmp_path, **{"stage_history": 6, **kw})
 
 
 @pytest.fixture(scope="module")
 def trained(demos, tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = make_cfg(demos, tmp_path_factory.mktemp("train"), steps=30)
-    run = Run(cfg, get_trainer("hil"), log=lambda *_: None)
-    logs = [run.train_step() for _ in range(cfg.steps)]
-    return run, logs
+    return tiny_run(make_cfg(demos, tmp_path_factory.mktemp("train"), steps=30))
 
 
 @pytest.fixture

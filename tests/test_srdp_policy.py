@@ -7,16 +7,14 @@ import numpy as np
 import pytest
 import torch
 
+from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import write_synthetic_demos
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, save_checkpoint
-from srdp_bench.diffusion.model import DiffusionConfig
+from srdp_bench.diffusion.checkpoint import save_checkpoint
 from srdp_bench.policies import PolicyLoadError, available_policies, make_policy
 from srdp_bench.srdp.stage_model import StageFilter, filter_step, transition_loss, transition_matrix
-from srdp_bench.training import Run, get_trainer
 
 from srdp_bench.baselines.srdp import ABLATIONS, SRDPPolicy, SRDPTrainConfig
 
-TINY_MODEL = DiffusionConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16)
 
 
 # ---------------------------------------------------------------------- stage model
@@ -88,18 +86,12 @@ def demos(tmp_path_factory):
 
 
 def make_cfg(demos, tmp_path, **kw):
-    base = dict(policy="srdp", task="coating", demos=(demos,), out=tmp_path / "run", batch_size=16, warmup_steps=2,
-                num_threads=1, progress=False, lr=3e-3, ship_dtype="float32", model=TINY_MODEL, stage_history=6)
-    return SRDPTrainConfig(**{**base, **kw})
+    return tiny_config(SRDPTrainConfig, "srdp", demos, tmp_path, **{"stage_history": 6, **kw})
 
 
 @pytest.fixture(scope="module")
 def trained(demos, tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = make_cfg(demos, tmp_path_factory.mktemp("train"), steps=40)
-    run = Run(cfg, get_trainer("srdp"), log=lambda *_: None)
-    losses = [run.train_step() for _ in range(cfg.steps)]
-    return run, losses
+    return tiny_run(make_cfg(demos, tmp_path_factory.mktemp("train"), steps=40))
 
 
 def test_config_validation(demos, tmp_path):
