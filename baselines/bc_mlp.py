@@ -31,8 +31,8 @@ if __name__ == "__main__":  # `python -m srdp_bench.baselines.bc_mlp`: run the C
     sys.exit(_main())
 
 import collections
+import io
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from srdp_bench.atomic_io import atomic_write_bytes
 from srdp_bench.policies import Policy, PolicyLoadError, register_policy
 
 NAME = "bc-mlp"
@@ -349,16 +350,10 @@ def _env_id(task: str, files: list[Path]) -> str | None:
 
 
 def _save(path: Path, ck: dict) -> None:
-    """torch.save to a temp file beside ``path``, then rename (a crash never leaves half a checkpoint)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        torch.save(ck, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """torch.save, written atomically (a crash never leaves half a checkpoint)."""
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def main(argv: list[str] | None = None) -> int:

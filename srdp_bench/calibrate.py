@@ -44,7 +44,6 @@ import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -55,6 +54,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 
+from srdp_bench.atomic_io import atomic_write_text  # noqa: E402
 from srdp_bench.process_model import CALIBRATION_FORMAT, CalibratedLaw, calibration_path  # noqa: E402
 
 # Seeds used elsewhere: the evaluation protocol (5001-5024), demonstrations (20001-23018) and the
@@ -489,26 +489,8 @@ def _library_versions() -> dict[str, str]:
 
 
 def write_atomic(path: Path, doc: dict) -> None:
-    """Write JSON to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)     # mkstemp makes 0600; the file ships, so use the usual mode
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=1, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write JSON to ``path`` atomically (:func:`srdp_bench.atomic_io.atomic_write_text`)."""
+    atomic_write_text(path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
 
 
 # ----------------------------------------------------------------------------- reports

@@ -41,8 +41,8 @@ from torch import nn
 
 from srdp_bench.dataset import DemoDataset
 from srdp_bench.diffusion.codec import ActionCodec
-from srdp_bench.diffusion.checkpoint import (atomic_write_bytes, cast_state_dict, load_checkpoint, make_payload,
-                                             save_checkpoint)
+from srdp_bench.atomic_io import atomic_write_bytes
+from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
 from srdp_bench.diffusion.ema import EMA
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.normalizer import MinMaxNormalizer

@@ -25,7 +25,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-import tempfile
 import xml.etree.ElementTree as ET
 from copy import deepcopy
 from pathlib import Path
@@ -46,6 +45,8 @@ from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots.panda import Panda
 from mani_skill.utils.structs.link import Link
 from mani_skill.utils.structs.pose import Pose
+
+from srdp_bench.atomic_io import atomic_write_text
 
 __all__ = [
     "ARM_STIFFNESS",
@@ -118,18 +119,10 @@ def cache_dir() -> Path:
 
 def _write_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` unless it already exists (names are content
-    hashes), via a temp file in the same directory and ``os.replace``."""
+    hashes), atomically (:func:`srdp_bench.atomic_io.atomic_write_text`)."""
     if path.exists():
         return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text)
 
 
 def _write_robot(stem: str, urdf: str, srdf: str) -> str:

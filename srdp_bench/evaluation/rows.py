@@ -19,8 +19,9 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from pathlib import Path
+
+from srdp_bench.atomic_io import atomic_write_text
 
 ROWS_FILE = "episodes.jsonl"
 SHARD_RE = re.compile(r"^episodes\.shard-(\d+)-of-(\d+)\.jsonl$")
@@ -103,32 +104,13 @@ def read_rows(path: Path, *, repair: bool = False) -> list[dict]:
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
-    """Replace ``path`` by ``rows`` atomically (temp file in the same folder, fsync, rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.chmod(tmp, 0o644)
-    try:
-        with os.fdopen(fd, "w") as f:
-            for row in rows:
-                f.write(json.dumps(row, allow_nan=False, separators=(",", ":")) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Replace ``path`` by ``rows`` atomically (:func:`srdp_bench.atomic_io.atomic_write_text`)."""
+    atomic_write_text(path, "".join(json.dumps(row, allow_nan=False, separators=(",", ":")) + "\n" for row in rows))
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.chmod(tmp, 0o644)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    """Replace ``path`` by ``text`` atomically (:func:`srdp_bench.atomic_io.atomic_write_text`)."""
+    atomic_write_text(path, text)
 
 
 def dedupe(rows: list[dict]) -> tuple[list[dict], int]:
