@@ -55,7 +55,7 @@ class DemoDataset:
 
     def __init__(self, paths: Path | str | Sequence[Path | str], obs_horizon: int = 2, pred_horizon: int = 16,
                  label_history: int | None = None, max_trajectories: int = 0, stages: Sequence[int] | None = None):
-        from srdp_bench.diffusion.checkpoint import file_sha256
+        from srdp_bench.provenance import sha256_file
 
         if isinstance(paths, (str, Path)):
             paths = [paths]
@@ -101,7 +101,7 @@ class DemoDataset:
                     lengths.append(len(a)), has_labels.append(labelled)
                     used.append(key)
                     self.traj_names.append(f"{p.name}:{key}")
-            self.files.append(DemoFile(p, file_sha256(p), used, meta))
+            self.files.append(DemoFile(p, sha256_file(p), used, meta))
         if not lengths:
             raise ValueError(f"no trajectories in {', '.join(str(p) for p in paths)}")
         for name, arrs in (("obs", obs), ("actions", act), ("activity", activity), ("process", process)):

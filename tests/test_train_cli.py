@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from srdp_bench.dataset import write_synthetic_demos
-from srdp_bench.diffusion.checkpoint import file_sha256, load_checkpoint
+from srdp_bench.diffusion.checkpoint import load_checkpoint
+from srdp_bench.provenance import sha256_file
 from srdp_bench.train import main
 
 TINY = ["--model.down-dims", "16", "32", "--model.n-groups", "4", "--model.step-embed-dim", "16",
@@ -41,7 +42,7 @@ def test_cli_runs_end_to_end(demos, tmp_path):
                                                if v.is_floating_point())
     meta = ship["meta"]
     assert meta["env_id"] == "srdp_bench.tasks:CoatingPolishing-v1" and meta["task_version"] == "synthetic-0"
-    assert meta["data"]["files"][0]["sha256"] == file_sha256(demos)
+    assert meta["data"]["files"][0]["sha256"] == sha256_file(demos)
     assert meta["train_config"]["steps"] == 6 and meta["train_config"]["model"]["down_dims"] == [16, 32]
     assert "protocol_version" in meta
     assert ship["action_codec"]["rotvec_starts"] == [6, 9] and set(ship["action_codec"]["binary"]) == {"15", "16", "17"}

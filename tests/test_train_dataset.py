@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from srdp_bench.dataset import DemoDataset, write_synthetic_demos
-from srdp_bench.diffusion.checkpoint import file_sha256
+from srdp_bench.provenance import sha256_file
 
 
 @pytest.fixture()
@@ -71,7 +71,7 @@ def test_stage_filter_and_limits(tiny):
 def test_provenance_hash_and_format_errors(tiny, tmp_path):
     ds = DemoDataset(tiny, pred_horizon=4)
     rec = ds.data_record()
-    assert rec["files"][0]["sha256"] == file_sha256(tiny) and rec["windows"] == 12 and rec["steps"] == 12
+    assert rec["files"][0]["sha256"] == sha256_file(tiny) and rec["windows"] == 12 and rec["steps"] == 12
     assert ds.meta["env_id"] == "srdp_bench.tasks:CoatingPolishing-v1" and ds.meta["task_version"] == "synthetic-0"
     with h5py.File(tiny, "a") as f:
         f["traj_0"]["actions"][0, 0] = 42.0

@@ -23,7 +23,6 @@ Shipped checkpoints live in ``srdp_bench/data/checkpoints/<policy>_<task>.pt`` (
 
 from __future__ import annotations
 
-import hashlib
 import io
 from importlib import resources
 from pathlib import Path
@@ -62,14 +61,6 @@ def checkpoint_or_shipped(policy: str, task: str, checkpoint: Path | None, used_
                               f"with `python -m srdp_bench.train --policy {policy} --task {task} --export {path}` "
                               f"or pass --checkpoint")
     return path
-
-
-def file_sha256(path: Path | str, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> Path:
