@@ -12,7 +12,7 @@ import torch
 
 from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import DemoDataset, write_synthetic_demos
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, save_checkpoint
+from srdp_bench.diffusion.checkpoint import save_checkpoint
 from srdp_bench.policies import PolicyLoadError, available_policies, make_policy
 from srdp_bench.training import available_trainers, get_trainer
 
@@ -244,13 +244,3 @@ def test_checkpoint_without_or_with_wrong_env_action_dim_is_rejected(trained):
     norule = dict(payload, method_config=dict(payload["method_config"], k_min=9000.0))
     with pytest.raises(PolicyLoadError, match="stiffness rule"):
         ACPPolicy.from_payload(norule, None)
-
-
-def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
-    import srdp_bench.diffusion.checkpoint as ck
-    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
-    path = default_checkpoint_path("acp", "coating")
-    assert path.parent == tmp_path
-    with pytest.raises(PolicyLoadError) as err:
-        make_policy("acp", None, "coating", None)
-    assert str(path) in str(err.value) and "python -m srdp_bench.train --policy acp --task coating" in str(err.value)

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import write_synthetic_demos
-from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint, save_checkpoint
+from srdp_bench.diffusion.checkpoint import load_checkpoint, save_checkpoint
 from srdp_bench.diffusion.model import DiffusionConfig
 from srdp_bench.policies import PolicyLoadError, available_policies, make_policy
 from srdp_bench.train import main as train_main
@@ -301,13 +301,3 @@ def test_bad_checkpoints_raise_policy_load_error(trained, tmp_path):
     dp_path = save_checkpoint(tmp_path / "dp.pt", dp_like)
     with pytest.raises(PolicyLoadError, match="not 'hil'"):
         make_policy("hil", None, "coating", dp_path)
-
-
-def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
-    import srdp_bench.diffusion.checkpoint as ck
-    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
-    path = default_checkpoint_path("hil", "coating")
-    assert path.parent == tmp_path
-    with pytest.raises(PolicyLoadError) as err:
-        make_policy("hil", None, "coating", None)
-    assert str(path) in str(err.value) and "python -m srdp_bench.train --policy hil --task coating" in str(err.value)

@@ -3,10 +3,12 @@ all together inside the size budget, each recording the command-line config it w
 
 import pytest
 
+import srdp_bench.diffusion.checkpoint as ck
+
 from srdp_bench.diffusion.checkpoint import checkpoint_dir, default_checkpoint_path, load_checkpoint
 import srdp_bench.baselines  # noqa: F401  (registers the built-in policies)
 from srdp_bench import policies
-from srdp_bench.policies import make_policy
+from srdp_bench.policies import PolicyLoadError, make_policy
 from srdp_bench.tasks import TASK_ENV_IDS
 
 BUDGET_BYTES = 40 * 1000 * 1000
@@ -41,3 +43,15 @@ def test_every_learned_method_loads_its_shipped_checkpoint(name, task):
     meta = load_checkpoint(path)["meta"]
     assert meta["task"] == task
     assert meta["train_config"]["task"] == task and meta["train_config"]["policy"] == SHARED.get(name, name)
+
+
+@pytest.mark.parametrize("name", sorted(set(LEARNED) - {"bc-mlp"}))
+def test_a_missing_shipped_checkpoint_names_the_file_and_the_train_command(name, tmp_path, monkeypatch):
+    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
+    trained_as = SHARED.get(name, name)
+    path = default_checkpoint_path(trained_as, "coating")
+    assert path.parent == tmp_path
+    with pytest.raises(PolicyLoadError) as err:
+        make_policy(name, None, "coating", None)
+    assert str(path) in str(err.value)
+    assert f"python -m srdp_bench.train --policy {trained_as} --task coating" in str(err.value)

@@ -10,7 +10,7 @@ import torch
 from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import write_synthetic_demos
 from srdp_bench.diffusion.checkpoint import save_checkpoint
-from srdp_bench.policies import PolicyLoadError, available_policies, make_policy
+from srdp_bench.policies import available_policies, make_policy
 from srdp_bench.srdp.stage_model import StageFilter, filter_step, transition_loss, transition_matrix
 
 from srdp_bench.baselines.srdp import ABLATIONS, SRDPPolicy, SRDPTrainConfig
@@ -214,16 +214,6 @@ def test_ablations_register_and_differ(trained):
     assert not torch.allclose(out["srdp"], out["srdp-no-stage"])
     e = pols["srdp-no-stage"].model.condition(torch.ones(1, 5) / 5, active=False)
     assert torch.count_nonzero(e) == 0
-
-
-def test_missing_default_checkpoint_names_file_and_command(tmp_path, monkeypatch):
-    import srdp_bench.diffusion.checkpoint as ck
-    monkeypatch.setattr(ck, "checkpoint_dir", lambda: tmp_path)   # where no checkpoint is, whatever ships
-    path = tmp_path / "srdp_coating.pt"
-    for name in ABLATIONS:
-        with pytest.raises(PolicyLoadError) as err:
-            make_policy(name, None, "coating", None)
-        assert str(path) in str(err.value) and "python -m srdp_bench.train --policy srdp" in str(err.value)
 
 
 def test_chunk_timing_counts_guidance_and_projection_only_in_process_stages(trained):
