@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from srdp_bench.process_model import CalibratedLaw, ProcessModel
-from srdp_bench.srdp.constraints import (ActionLayout, ConstraintConfig, constraint_energies, energy_gradients,
+from srdp_bench.srdp.constraints import (ActionLayout, ConstraintConfig, GuidancePlan, constraint_energies,
                                          grad_to_normalised, guidance_step, predicted_log_ra)
 from srdp_bench.tasks.task_config import load_task_config
 
@@ -205,7 +205,8 @@ def test_closed_form_gradients_equal_autograd_through_the_energies(table, seed, 
     en = constraint_energies(F, v, idx, table, cfg, prev)
     total = cfg.gamma_R * en.E_R.sum() * cfg.use_roughness + cfg.gamma_P * en.E_P.sum() * cfg.use_feasibility
     want_F, want_v = torch.autograd.grad(total, (F, v), allow_unused=True)
-    got_F, got_v = energy_gradients(F.detach(), v.detach(), idx, table, cfg, prev)
+    plan = GuidancePlan(idx, table, cfg, *F.shape, prev)
+    got_F, got_v = (torch.as_tensor(g) for g in plan.gradients(F.detach().numpy(), v.detach().numpy()))
     torch.testing.assert_close(got_F, want_F if want_F is not None else torch.zeros_like(got_F))
     torch.testing.assert_close(got_v, want_v if want_v is not None else torch.zeros_like(got_v))
     assert float(got_F[0].abs().max()) == 0.0 and float(got_F[5].abs().max()) == 0.0   # non-process rows

@@ -367,15 +367,6 @@ class GuidancePlan:
         return np.where(self.mask, gF, 0.0), np.where(self.mask, gv, 0.0)
 
 
-def energy_gradients(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
-                     cfg: ConstraintConfig, prev: torch.Tensor | None = None,
-                     rows: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Closed-form (dG/dF, dG/dv) (B, H) of the guidance objective (:class:`GuidancePlan`) as tensors like F."""
-    plan = GuidancePlan(stage_idx, table, cfg, F.shape[0], F.shape[1], prev, rows)
-    gF, gv = plan.gradients(F.detach().cpu().double().numpy(), v.detach().cpu().double().numpy())
-    return torch.as_tensor(gF).to(F), torch.as_tensor(gv).to(v)
-
-
 def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
                   cfg: ConstraintConfig, prev: torch.Tensor | None = None, layout: ActionLayout = ActionLayout(),
                   scale: float = 1.0, rows: dict[str, torch.Tensor] | None = None, with_info: bool = True,
