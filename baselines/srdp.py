@@ -60,8 +60,8 @@ from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
 from srdp_bench.policies import PolicyLoadError, register_policy
-from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, ConstraintConfig, GuidancePlan, guidance_step,
-                                         project_actions)
+from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, ConstraintConfig, GuidancePlan,
+                                         ProjectionPlan, guidance_step, project_actions)
 from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, transition_loss,
                                          transition_matrix)
 from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
@@ -191,7 +191,8 @@ class SRDPPolicy(DiffusionPolicy):
         if process_model.num_stages != model.num_stages:
             raise PolicyLoadError(f"checkpoint has {model.num_stages} stages, task {self.task!r} has "
                                   f"{process_model.num_stages}")
-        base = constraints or ConstraintConfig(horizon=cfg.pred_horizon)
+        # receding horizon: only the first action_horizon steps of a chunk execute, so those are projected
+        base = constraints or ConstraintConfig(horizon=cfg.pred_horizon, projected_steps=cfg.action_horizon)
         self.constraints = dataclasses.replace(base, use_roughness=base.use_roughness and self.components["roughness"],
                                                use_feasibility=base.use_feasibility and self.components["feasibility"])
         self.projector = ChunkProjector(self.constraints)
@@ -282,6 +283,7 @@ class SRDPPolicy(DiffusionPolicy):
         timing = dict(guidance_s=0.0, projection_s=0.0, guidance_calls=0, projection_calls=0)
         if constrained:
             plan = GuidancePlan(stage, table, cc, B, cc.horizon, prev, rows)
+            projection_plan = ProjectionPlan(self.projector, stage, table, prev)
 
             def guide(k, x, x0):
                 t0 = time.perf_counter()
@@ -292,11 +294,14 @@ class SRDPPolicy(DiffusionPolicy):
 
             def project(k, x, x0):
                 t0 = time.perf_counter()
+                last = k == 0                     # the executed output: keep its diagnostics
                 out, res = project_actions(x, norm, stage, table, self.projector, prev, layout,
-                                           relaxed_only=not cc.full_projection(k))
+                                           relaxed_only=not cc.full_projection(k), plan=projection_plan,
+                                           with_result=last)
                 timing["projection_s"] += time.perf_counter() - t0
                 timing["projection_calls"] += 1
-                self.last_projection = res
+                if last:
+                    self.last_projection = res
                 return out
         self.last_projection = None
         self.chunk_timing = timing

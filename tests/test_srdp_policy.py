@@ -175,7 +175,9 @@ def test_projected_chunks_lie_in_the_feasible_set(trained, variant):
                                                      generator=torch.Generator().manual_seed(0)))
     res = pol.last_projection
     assert res is not None and not res.skipped.any()
-    F, v = chunk[..., 14], chunk[..., 13]
+    He = pol.constraints.projection_horizon          # the executed steps (receding horizon)
+    assert He == pol.cfg.action_horizon < chunk.shape[1]
+    F, v = chunk[:, :He, 14], chunk[:, :He, 13]
     for i in range(B):
         if not bool(res.infeasible[i]):
             assert _in_omega(pol, F[i].double(), v[i].double(), stage[i], prev[i]) <= 2e-3, (variant, i)

@@ -322,6 +322,8 @@ def test_ablation_switches():
     (dict(slack_weight=0.0), "slack_weight"),
     (dict(max_sqp_iters=0), "max_sqp_iters"),
     (dict(backend="cvxopt"), "backend"),
+    (dict(horizon=8, projected_steps=9), "projected_steps"),
+    (dict(projected_steps=0), "projected_steps"),
 ])
 def test_config_validation(kwargs, msg):
     with pytest.raises(ValueError, match=msg):
@@ -376,6 +378,73 @@ def test_chunk_projector_checks_shapes(coating_table):
         assert res.F.shape == (B, 8) and res.infeasible.shape == (B,)
 
 
+def test_projected_steps_cover_the_leading_steps_only(coating_table):
+    """projected_steps = 8 on 16-step chunks: the first 8 steps are projected as a chunk of 8 would
+    be (the link to the last executed step included); the other 8 come back as sampled."""
+    g = torch.Generator().manual_seed(3)
+    F = 4 + 25 * torch.rand(2, 16, generator=g, dtype=torch.float64)
+    v = 0.005 + 0.06 * torch.rand(2, 16, generator=g, dtype=torch.float64)
+    stage, prev = torch.tensor([1, 2]), torch.tensor([[10.0, 0.03], [20.0, 0.02]], dtype=torch.float64)
+    head = ChunkProjector(ConstraintConfig(horizon=16, projected_steps=8))(F, v, stage, coating_table, prev)
+    alone = ChunkProjector(ConstraintConfig(horizon=8))(F[:, :8], v[:, :8], stage, coating_table, prev)
+    assert torch.equal(head.F[:, 8:], F[:, 8:]) and torch.equal(head.v[:, 8:], v[:, 8:])
+    assert torch.allclose(head.F[:, :8], alone.F, rtol=1e-9) and torch.allclose(head.v[:, :8], alone.v, rtol=1e-9)
+    assert int(head.iterations.sum()) > 0 and not head.infeasible.any()
+
+
+def test_sequence_stops_within_tolerance_of_a_converged_run():
+    """The sequence stops once the first-order gain of re-linearising is below sqp_tol x objective;
+    the result stays within that of a run iterated to convergence (sqp_tol 1e-12, 50 QPs)."""
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
+    fast, slow = ChunkProjector(ConstraintConfig()), ChunkProjector(ConstraintConfig(sqp_tol=1e-12, max_sqp_iters=50))
+    rng = np.random.default_rng(11)
+    qps_fast, qps_slow = 0, 0
+    for _ in range(20):
+        F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
+        y0 = np.r_[np.log(F0), np.log(v0)]
+        Ff, vf, inf_f, _, nf = fast.project_one(F0, v0, p)
+        Fs, vs, inf_s, _, ns = slow.project_one(F0, v0, p)
+        assert inf_f == inf_s
+        if inf_f:
+            continue
+        obj_f = float(((np.r_[np.log(Ff), np.log(vf)] - y0) ** 2).sum())
+        obj_s = float(((np.r_[np.log(Fs), np.log(vs)] - y0) ** 2).sum())
+        assert obj_f <= obj_s * (1 + 1e-5)          # one QP alone is off by up to 5e-2 here
+        qps_fast, qps_slow = qps_fast + nf, qps_slow + ns
+    assert qps_fast < qps_slow
+
+
+def test_active_set_step_matches_osqp():
+    """solve_on_active_set, from the guess the sequence makes (the rows the linearisation point sits
+    on or violates), returns OSQP's solution of the same QP, or None."""
+    cfg = ConstraintConfig()
+    proj = ChunkProjector(cfg)
+    qp = proj._hard
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
+    rng = np.random.default_rng(2)
+    hits = 0
+    for _ in range(30):
+        F0 = np.clip(10.0 + np.cumsum(rng.normal(0, 2.5, 16)), 1.0, 40.0)     # a random walk: rate rows bind
+        v0 = np.clip(0.03 + np.cumsum(rng.normal(0, 0.012, 16)), 0.002, 0.09)
+        y0 = np.r_[np.log(F0), np.log(v0)]
+        a_r, b_r, _ = proj.relaxed(y0[:16], y0[16:], p)
+        q, vals, l, u = qp.base(p, y0)
+        qp.linearise(p, a_r, b_r, vals, u)
+        reference = qp.solve(q, vals, l, u, None)
+        qp.load(vals)
+        upper, lower = qp.guess_active_set(l, u, np.r_[a_r, b_r])
+        out = qp.solve_on_active_set(q, l, u, upper, lower)
+        if out is not None:
+            hits += 1
+            np.testing.assert_allclose(out[0], reference[0], atol=1e-6)
+        nothing = np.zeros(qp.m, dtype=bool)
+        if bool(upper.any()):    # binding rows: no active-set round from an empty guess can settle
+            assert qp.solve_on_active_set(q, l, u, nothing, nothing, rounds=1) is None
+    assert hits >= 15
+
+
 def test_inner_linearisation_keeps_rate_rows_exact():
     """Every QP iterate of the convex-concave sequence meets the exact rate limits (inner approximation)."""
     cfg = ConstraintConfig()
@@ -383,15 +452,17 @@ def test_inner_linearisation_keeps_rate_rows_exact():
     p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
                     dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
     seen = []
-    solve = proj._hard.solve
 
-    def spy(*a):
-        out = solve(*a)
-        if out is not None:
-            seen.append(out[0][:32].copy())
-        return out
+    def spy(solve):
+        def wrapped(*a):
+            out = solve(*a)
+            if out is not None:
+                seen.append(out[0][:32].copy())
+            return out
+        return wrapped
 
-    proj._hard.solve = spy
+    proj._hard.solve = spy(proj._hard.solve)                            # OSQP
+    proj._hard.solve_on_active_set = spy(proj._hard.solve_on_active_set)  # the active-set step
     rng = np.random.default_rng(5)
     F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
     proj.project_one(F0, v0, p)

@@ -60,8 +60,8 @@ Every result is checked against the exact constraints in physical units (``viola
 
 from __future__ import annotations
 
-import dataclasses
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -74,6 +74,13 @@ from srdp_bench.process_model import LOG_FLOOR, StageTable
 OSQP_SOLVED = (1, 2)   # OSQP status_val: solved, solved inaccurate
 SLACK_CURVATURE = 1.0  # quadratic weight on the slacks (next to the L1 weight, see _QP)
 HARD_MAX_ITER = 500   # ADMM iterations before the hard QP is taken as infeasible (the slack QP then runs)
+OSQP_CHECK_EVERY = 10  # ADMM iterations between termination checks (OSQP's default 25 overshoots: a
+                       # warm-started QP here converges in ~10-30)
+ACTIVE_SET_TOL = 1e-9  # row and dual-sign tolerance of _QP.solve_on_active_set (log units)
+ACTIVE_SET_ROUNDS = 4  # active-set corrections _QP.solve_on_active_set tries before OSQP answers
+CLEAN_TOL = 1e-12     # a QP solution further than this outside bands ∩ strip is re-projected onto them
+RATE_MARGIN = 10.0    # the rate rows are tightened by RATE_MARGIN * osqp_eps (log units), so that the
+                      # solver's residual (~eps, when polishing fails) stays inside the exact rate limits
 
 
 class Normaliser(Protocol):
@@ -105,7 +112,12 @@ class ConstraintConfig:
     """
 
     horizon: int = 16
-    """Chunk length H the projector is built for."""
+    """Chunk length H."""
+    projected_steps: int | None = None
+    """Leading steps of each chunk the projection covers (None: all ``horizon``). A receding-horizon
+    policy executes only its first H_e steps and then samples a new chunk, so projecting those is
+    the minimum change to what executes; the rest of the chunk is left as sampled. SRDP sets its
+    action horizon H_e."""
     gamma_R: float = 0.05
     """Step size on grad E_R (normalised action units per unit energy); must exceed gamma_P."""
     gamma_P: float = 0.02
@@ -151,6 +163,9 @@ class ConstraintConfig:
     def __post_init__(self):
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.projected_steps is not None and not 1 <= self.projected_steps <= self.horizon:
+            raise ValueError(f"projected_steps must be in [1, horizon = {self.horizon}] or None, "
+                             f"got {self.projected_steps}")
         for name in ("gamma_R", "gamma_P"):
             val = getattr(self, name)
             if not (math.isfinite(val) and val >= 0):
@@ -184,6 +199,11 @@ class ConstraintConfig:
             raise ValueError(f"backend must be 'osqp' or 'qpsolvers', got {self.backend!r}")
         if self.rate_projection not in ("last", "every"):
             raise ValueError(f"rate_projection must be 'last' or 'every', got {self.rate_projection!r}")
+
+    @property
+    def projection_horizon(self) -> int:
+        """Steps the projection covers (``projected_steps``, or the whole chunk)."""
+        return self.horizon if self.projected_steps is None else self.projected_steps
 
     def full_projection(self, k: int) -> bool:
         """Whether the projection at training-scale timestep k (<= k_c) includes the rate rows."""
@@ -293,6 +313,26 @@ class GuidanceInfo:
     max_change: float
 
 
+_AFFINE: "weakref.WeakKeyDictionary[Normaliser, dict]" = weakref.WeakKeyDictionary()
+
+
+def affine_columns(normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, half), each (2,), of an affine normaliser's F and v columns: ``phys = lo + (x + 1) half``
+    (read off by unnormalising -1 and 0; the diffusion core's min-max normaliser is affine). Cached
+    per normaliser object, which is taken to be immutable."""
+    try:
+        cache = _AFFINE.setdefault(normaliser, {})
+    except TypeError:          # not weak-referenceable: no cache
+        cache = {}
+    key = (layout, A)
+    if key not in cache:
+        cols = [layout.force, layout.feed]
+        lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
+        half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
+        cache[key] = (lo, half)
+    return cache[key]
+
+
 class GuidancePlan:
     """The guidance objective ``G = gamma_R E_R + gamma_P E_P`` of :func:`constraint_energies`
     (disabled terms dropped) with its closed-form gradient, for one batch of chunks.
@@ -335,16 +375,6 @@ class GuidancePlan:
             self.F_lo, self.F_hi, self.dF = col["F_min"], col["F_max"], col["dF"]
             self.v_lo, self.v_hi, self.dv = col["v_min"], col["v_max"], col["dv"]
 
-    def affine(self, normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, half) of the normaliser's F and v columns, ``phys = lo + (x + 1) half`` (cached per normaliser)."""
-        key = (id(normaliser), layout, A)
-        if getattr(self, "_affine_key", None) != key:
-            cols = [layout.force, layout.feed]
-            lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
-            half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
-            self._affine_key, self._affine = key, (lo, half)
-        return self._affine
-
     def _feasibility(self, x, x_prev0, lo, hi, step, k):
         bound = np.maximum(x - hi, 0.0) - np.maximum(lo - x, 0.0)
         prev_seq = np.concatenate([np.where(self.linked, x_prev0, x[:, :1]), x[:, :-1]], axis=1)
@@ -380,7 +410,7 @@ def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tens
     B, H, A = x.shape
     plan = plan or GuidancePlan(stage_idx, table, cfg, B, H, prev, rows)
     f, fv = layout.force, layout.feed
-    lo, half = plan.affine(normaliser, layout, A)           # phys = lo + (x + 1) * half, per column
+    lo, half = affine_columns(normaliser, layout, A)        # phys = lo + (x + 1) * half, per column
     xs = x.detach().cpu()
     F = lo[0] + (xs[..., f].double().numpy() + 1.0) * half[0]
     v = lo[1] + (xs[..., fv].double().numpy() + 1.0) * half[1]
@@ -439,34 +469,70 @@ class ChunkParams:
     F_prev: float = float("nan")
     v_prev: float = float("nan")
 
-    @property
-    def linked(self) -> bool:
-        return math.isfinite(self.F_prev) and math.isfinite(self.v_prev)
+    def __post_init__(self):
+        # derived constants, read several times per chunk: the log bands and whether there is a link
+        log = lambda x: math.log(x) if x > 0 else -math.inf  # noqa: E731
+        object.__setattr__(self, "log_lo", (log(self.F_min), log(self.v_min)))
+        object.__setattr__(self, "log_hi", (log(self.F_max), log(self.v_max)))
+        object.__setattr__(self, "linked", math.isfinite(self.F_prev) and math.isfinite(self.v_prev))
+
+
+def _rate_excess(x: np.ndarray, x_prev: float, d: float, linked: bool) -> float:
+    """Largest |x_t - x_{t-1}| / d - 1 over the chunk (t = 1 against x_prev when linked)."""
+    worst = float(np.abs(x[1:] - x[:-1]).max()) if x.size > 1 else 0.0
+    if linked:
+        worst = max(worst, abs(float(x[0]) - x_prev))
+    return worst / d - 1.0
+
+
+def violations(a: np.ndarray, b: np.ndarray, p: ChunkParams, cfg: ConstraintConfig) -> tuple[float, float]:
+    """Largest violations at log F = a, log v = b (H,) of (bands ∩ roughness strip, rate limits),
+    each 0 when met: the strip in log Ra, bounds relative to the band edge, rates as a fraction of
+    r dt."""
+    in_set = 0.0
+    if cfg.use_roughness:
+        in_set = max(in_set, float(np.abs(p.alpha * a + p.gamma * b - p.b).max()) - p.tol)
+    if not cfg.use_feasibility:
+        return in_set, 0.0
+    F, v = np.exp(a), np.exp(b)
+    in_set = max(in_set, (p.F_min - float(F.min())) / p.F_min, (float(F.max()) - p.F_max) / p.F_min,
+                 (p.v_min - float(v.min())) / p.v_min, (float(v.max()) - p.v_max) / p.v_min)
+    return in_set, _rates(F, v, p)
+
+
+def _rates(F: np.ndarray, v: np.ndarray, p: ChunkParams) -> float:
+    return max(0.0, _rate_excess(F, p.F_prev, p.dF, p.linked), _rate_excess(v, p.v_prev, p.dv, p.linked))
+
+
+def rate_violation(a: np.ndarray, b: np.ndarray, p: ChunkParams, cfg: ConstraintConfig) -> float:
+    """The rate-limit part of :func:`violations` alone."""
+    return _rates(np.exp(a), np.exp(b), p) if cfg.use_feasibility else 0.0
 
 
 def exact_violation(a: np.ndarray, b: np.ndarray, p: ChunkParams, cfg: ConstraintConfig,
                     rates_only: bool = False) -> float:
-    """Largest violation of the exact constraints at log F = a, log v = b (H,): roughness band in
-    log Ra, bounds relative to the band edge, rates as a fraction of r dt (0 when feasible)."""
-    viol = [0.0]
-    if rates_only:
-        if cfg.use_feasibility:
-            F, v = np.exp(a), np.exp(b)
-            Fp = np.concatenate([[p.F_prev if p.linked else F[0]], F[:-1]])
-            vp = np.concatenate([[p.v_prev if p.linked else v[0]], v[:-1]])
-            viol += [float(np.max(np.abs(F - Fp) / p.dF - 1.0)), float(np.max(np.abs(v - vp) / p.dv - 1.0))]
-        return max(viol)
-    if cfg.use_roughness:
-        viol.append(float(np.max(np.abs(p.alpha * a + p.gamma * b - p.b) - p.tol)))
-    if cfg.use_feasibility:
-        F, v = np.exp(a), np.exp(b)
-        viol.append(float(np.max(np.maximum(p.F_min - F, F - p.F_max) / p.F_min)))
-        viol.append(float(np.max(np.maximum(p.v_min - v, v - p.v_max) / p.v_min)))
-        Fp = np.concatenate([[p.F_prev if p.linked else F[0]], F[:-1]])
-        vp = np.concatenate([[p.v_prev if p.linked else v[0]], v[:-1]])
-        viol.append(float(np.max(np.abs(F - Fp) / p.dF - 1.0)))
-        viol.append(float(np.max(np.abs(v - vp) / p.dv - 1.0)))
-    return max(viol)
+    """Largest violation of the exact constraints at log F = a, log v = b (H,) (see
+    :func:`violations`; ``rates_only``: the rate limits alone)."""
+    in_set, rates = violations(a, b, p, cfg)
+    return rates if rates_only else max(in_set, rates)
+
+
+def _strip_segment(alpha: float, gamma: float, c: float, lo: tuple[float, float], hi: tuple[float, float]):
+    """The segment box ∩ {alpha a + gamma b = c} as (foot (pa, pb), direction (ua, ub), t range
+    (t_lo, t_hi)), the line being y(t) = foot + t u with unit u; t_lo > t_hi when the line misses
+    the box."""
+    nn = alpha * alpha + gamma * gamma
+    norm = math.sqrt(nn)
+    pa, pb, ua, ub = c * alpha / nn, c * gamma / nn, -gamma / norm, alpha / norm
+    t_lo, t_hi = -math.inf, math.inf
+    for u, p, l, h in ((ua, pa, lo[0], hi[0]), (ub, pb, lo[1], hi[1])):
+        if u == 0.0:           # the line runs along this axis: wholly inside its bounds or outside
+            if not l <= p <= h:
+                t_lo, t_hi = math.inf, -math.inf
+            continue
+        e1, e2 = (l - p) / u, (h - p) / u
+        t_lo, t_hi = max(t_lo, min(e1, e2)), min(t_hi, max(e1, e2))
+    return pa, pb, ua, ub, t_lo, t_hi
 
 
 def project_box_strip(a0, b0, alpha: float, gamma: float, c_lo: float, c_hi: float,
@@ -474,69 +540,43 @@ def project_box_strip(a0, b0, alpha: float, gamma: float, c_lo: float, c_hi: flo
     """Exact Euclidean projection of points (a0, b0) (arrays of one shape) onto
     {lo <= (a, b) <= hi} ∩ {c_lo <= alpha a + gamma b <= c_hi}, elementwise.
 
-    KKT: the solution is y(lam) = clip(y0 - lam n, lo, hi) with n = (alpha, gamma) and lam the
-    strip's multiplier; s(lam) = n . y(lam) is piecewise linear and non-increasing, so lam is found
-    exactly from its breakpoints (where a coordinate reaches a bound). When the strip misses the
-    box, lam -> +-inf: the box corner nearest the strip (least violation; the nearest such point).
-    Bounds may be infinite (no box: the plain strip projection).
+    Where the box projection clip(y0) lies in the strip it is the answer. Otherwise the side it
+    violates is active at the optimum (were it slack, the optimum would be the box projection), so
+    the answer is the projection onto the segment box ∩ {n . y = c}, n = (alpha, gamma): the foot
+    of y0 on the line, moved along the line into the segment. When the line misses the box, the
+    whole box violates that side and the answer is the box point of least violation: the corner
+    nearest the strip (along a zero component of n, y0 clipped). Bounds may be infinite (no box:
+    the plain strip projection).
     """
-    a0, b0 = np.asarray(a0, dtype=float), np.asarray(b0, dtype=float)
-    y0 = np.stack([a0, b0], axis=-1)                           # (..., 2)
-    n = np.array([alpha, gamma], dtype=float)
-    lo_, hi_ = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
-    nn = float(n @ n)
-    if nn == 0.0:
-        y = np.clip(y0, lo_, hi_)
-        return y[..., 0], y[..., 1]
+    a, b, _ = _box_strip(np.asarray(a0, dtype=float), np.asarray(b0, dtype=float), alpha, gamma, c_lo, c_hi,
+                         (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
+    return a, b
 
-    if not (np.all(np.isfinite(lo_)) and np.all(np.isfinite(hi_))):
-        if np.any(np.isfinite(lo_)) or np.any(np.isfinite(hi_)):
-            raise ValueError("bounds must be all finite or all infinite")
-        s0 = y0 @ n                                         # no box: the plain strip projection
-        lam = np.where(s0 > c_hi, (s0 - c_hi) / nn, np.where(s0 < c_lo, (s0 - c_lo) / nn, 0.0))
-        out = y0 - lam[..., None] * n
-        return out[..., 0], out[..., 1]
 
-    def at(lam):                                              # lam (..., k) -> y (..., k, 2)
-        return np.clip(y0[..., None, :] - lam[..., None] * n, lo_, hi_)
-
-    y = np.clip(y0, lo_, hi_)
-    s0 = y @ n
-    if np.all((s0 >= c_lo) & (s0 <= c_hi)):                  # the strip is inactive: the box projection
-        return y[..., 0], y[..., 1]
-    # the plain strip projection, where it lands inside the box, is the answer there
-    s_raw = y0 @ n
-    lam_raw = np.where(s_raw > c_hi, (s_raw - c_hi) / nn, np.where(s_raw < c_lo, (s_raw - c_lo) / nn, 0.0))
-    y_raw = y0 - lam_raw[..., None] * n
-    in_box = np.all((y_raw >= lo_) & (y_raw <= hi_), axis=-1)
-    done = ((s0 >= c_lo) & (s0 <= c_hi)) | in_box
-    out = np.where(((s0 >= c_lo) & (s0 <= c_hi))[..., None], y, y_raw)
-    if np.all(done):
-        return out[..., 0], out[..., 1]
-    for side, target in ((1.0, c_hi), (-1.0, c_lo)):
-        need = ((s0 > target) if side > 0 else (s0 < target)) & ~done
-        if not np.isfinite(target) or not need.any():
+def _box_strip(a0: np.ndarray, b0: np.ndarray, alpha: float, gamma: float, c_lo: float, c_hi: float,
+               lo: tuple[float, float], hi: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, bool]:
+    """:func:`project_box_strip` on float arrays, plus whether the strip's line missed the box."""
+    a, b = a0.clip(lo[0], hi[0]), b0.clip(lo[1], hi[1])
+    missed = False
+    if alpha == 0.0 and gamma == 0.0:
+        return a, b, missed
+    s = alpha * a + gamma * b
+    for side, c in ((1.0, c_hi), (-1.0, c_lo)):
+        act = s > c if side > 0 else s < c
+        if not act.any():
             continue
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bp = np.concatenate([(y0 - lo_) / n, (y0 - hi_) / n], axis=-1)       # (..., 4)
-        bp = np.where(np.isfinite(bp) & (side * bp > 0), bp, 0.0)
-        lams = np.sort(np.concatenate([np.zeros(bp.shape[:-1] + (1,)), bp], axis=-1), axis=-1)
-        if side < 0:
-            lams = lams[..., ::-1]
-        ys = at(lams)                                              # (..., 5, 2); the last is the corner
-        ss = ys @ n                                                # monotone along the walk
-        crossed = (ss <= target) if side > 0 else (ss >= target)
-        ok = crossed.any(axis=-1)
-        j = np.maximum(np.argmax(crossed, axis=-1), 1)             # first point past the target
-        take = lambda arr, k: np.take_along_axis(arr, k[..., None], -1)[..., 0]  # noqa: E731
-        l0, l1, s_0, s_1 = take(lams, j - 1), take(lams, j), take(ss, j - 1), take(ss, j)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            frac = np.where(s_1 != s_0, (target - s_0) / (s_1 - s_0), 0.0)
-        lam = l0 + np.clip(frac, 0.0, 1.0) * (l1 - l0)
-        y_sol = at(lam[..., None])[..., 0, :]
-        y_side = np.where(ok[..., None], y_sol, ys[..., -1, :])    # strip out of reach: the corner
-        out = np.where(need[..., None], y_side, out)
-    return out[..., 0], out[..., 1]
+        pa, pb, ua, ub, t_lo, t_hi = _strip_segment(alpha, gamma, c, lo, hi)
+        if t_lo <= t_hi:
+            t = (ua * a0[act] + ub * b0[act]).clip(t_lo, t_hi)
+            a[act] = (pa + t * ua).clip(lo[0], hi[0])
+            b[act] = (pb + t * ub).clip(lo[1], hi[1])
+        else:  # least violation: minimise side * n . y over the box
+            missed = True
+            if alpha != 0.0:
+                a[act] = lo[0] if side * alpha > 0 else hi[0]
+            if gamma != 0.0:
+                b[act] = lo[1] if side * gamma > 0 else hi[1]
+    return a, b, missed
 
 
 def _phi(x: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
@@ -565,6 +605,7 @@ class _QP:
 
     def __init__(self, H: int, soft: bool, cfg: "ConstraintConfig"):
         self.H, self.soft, self.cfg = H, soft, cfg
+        self.margin = RATE_MARGIN * cfg.osqp_eps
         ia, ib = np.arange(H), H + np.arange(H)
         nS = 6 * H if soft else 0
         self.n = 2 * H + nS
@@ -632,12 +673,31 @@ class _QP:
         self.q = np.zeros(self.n)
         if soft:
             self.q[2 * H:] = cfg.slack_weight
-        self.solver = None
+        self.solver = self._setup_osqp() if cfg.backend == "osqp" else None
+        self.active_set_hits = 0  # QPs answered by solve_on_active_set (diagnostics)
+        self.synced = False      # OSQP holds this chunk's q and l (set by base() for a new chunk)
+        self.dense = np.zeros((self.m, self.n))   # A as a dense array, for solve_on_active_set
         self.iterations = 0      # ADMM iterations over the problem's life (diagnostics)
+
+    def _setup_osqp(self):
+        """The persistent OSQP problem (set up once, a few ms; chunks then only update its numbers)."""
+        import osqp
+
+        cfg = self.cfg
+        solver = osqp.OSQP()
+        A = sp.csc_matrix((np.ones_like(self.vals0), self.rows, self.indptr), shape=(self.m, self.n))   # the pattern
+        # a feasible warm-started QP takes tens of ADMM iterations; proving a hard QP infeasible
+        # can take thousands, so the hard problem gives up early and the slack problem answers
+        solver.setup(self.P, self.q, A, np.full(self.m, -np.inf), np.full(self.m, np.inf),
+                     verbose=False, polishing=True, eps_abs=cfg.osqp_eps, eps_rel=cfg.osqp_eps,
+                     max_iter=20000 if self.soft else HARD_MAX_ITER, warm_starting=True,
+                     polish_refine_iter=5, check_termination=OSQP_CHECK_EVERY)
+        return solver
 
     def base(self, p: "ChunkParams", y0: np.ndarray):
         """(q, A data, l, u) of chunk ``p`` with the rate rows' numbers still unset."""
         H, cfg, inf = self.H, self.cfg, np.inf
+        self.synced = False
         q = self.q.copy()
         q[: 2 * H] = -2.0 * y0
         vals = self.vals0.copy()
@@ -646,13 +706,13 @@ class _QP:
         if cfg.use_roughness:
             l[self.r_strip], u[self.r_strip] = p.b - p.tol, p.b + p.tol
         if cfg.use_feasibility:
-            l[self.r_box[:H]], u[self.r_box[:H]] = math.log(p.F_min), math.log(p.F_max)
-            l[self.r_box[H:]], u[self.r_box[H:]] = math.log(p.v_min), math.log(p.v_max)
+            l[self.r_box[:H]], u[self.r_box[:H]] = p.log_lo[0], p.log_hi[0]
+            l[self.r_box[H:]], u[self.r_box[H:]] = p.log_lo[1], p.log_hi[1]
             for var, d, x0 in (("a", p.dF, p.F_prev), ("b", p.dv, p.v_prev)):
                 if p.linked:
-                    u[self.r_up[var][0]] = math.log(x0 + d)
+                    u[self.r_up[var][0]] = math.log(x0 + d) - self.margin
                     if x0 > d:
-                        u[self.r_dn[var][0]] = -math.log(x0 - d)
+                        u[self.r_dn[var][0]] = -math.log(x0 - d) - self.margin
         if self.soft:
             l[self.r_slack] = 0.0
         return q, vals, l, u
@@ -666,26 +726,87 @@ class _QP:
             kp, tp, kc, tc = self.k_slope[var]
             vals[kp], vals[kc] = -dph[tp], -dph[tc]
             c = ph - dph * hat
-            u[self.r_up[var][1:]] = c[:-1]
-            u[self.r_dn[var][1:]] = c[1:]
+            u[self.r_up[var][1:]] = c[:-1] - self.margin
+            u[self.r_dn[var][1:]] = c[1:] - self.margin
+
+    def tangent_gain(self, p: "ChunkParams", y_hat: np.ndarray, y: np.ndarray, duals: np.ndarray | None) -> float:
+        """First-order estimate of how much the objective can still fall by re-linearising at y, the
+        solution of the QP linearised at y_hat: sum_i mu_i delta_i over the rate rows, with delta_i =
+        phi(x) - tangent(x) >= 0 the slack the tangent at y_hat gave away at y and mu_i >= 0 the
+        row's dual (objective units per log unit). inf without duals (the qpsolvers backend)."""
+        if duals is None:
+            return math.inf
+        H, gain = self.H, 0.0
+        for var, d, xh, x in (("a", p.dF, y_hat[:H], y[:H]), ("b", p.dv, y_hat[H:], y[H:])):
+            ph, dph = _phi(xh, d)
+            delta = np.log(np.exp(x) + d) - ph - dph * (x - xh)        # (H,) at each linearisation point
+            mu_up = np.maximum(duals[self.r_up[var][1:]], 0.0)        # up row t uses step t-1's point
+            mu_dn = np.maximum(duals[self.r_dn[var][1:]], 0.0)        # down row t uses step t's point
+            gain += float(mu_up @ delta[:-1] + mu_dn @ delta[1:])
+        return gain
+
+    def solve_on_active_set(self, q, l, u, upper: np.ndarray, lower: np.ndarray,
+                            rounds: int = ACTIVE_SET_ROUNDS):
+        """The QP's solution found from a guess of its active set, or None.
+
+        ``upper`` / ``lower`` (m,) bool: the rows guessed to hold at u / at l. Each round solves
+        the equality-constrained QP on them directly (P = 2I: z = y0 - A_S' mu with (A_S A_S') mu =
+        A_S y0 - r_S, y0 = -q/2) and stops when z meets every row and the duals 2 mu have the right
+        signs: these are the KKT conditions of this convex QP, so z is then its solution. Otherwise
+        the rows z violates join the set and the rows with a wrong-signed dual leave it (a
+        primal-dual active-set step), for up to ``rounds`` rounds; None if that does not settle
+        (the caller then runs OSQP). With a good guess (the previous QP's active set, or the rows
+        the linearisation point sits on or violates) this is OSQP's polishing step without the
+        ADMM iterations and the matrix factorisation. Hard problem only (no slacks); ``dense`` must
+        hold the QP's matrix (:meth:`load`)."""
+        if self.soft:
+            return None
+        tol, A = ACTIVE_SET_TOL, self.dense
+        y0 = -0.5 * q
+        for _ in range(rounds):
+            act = np.flatnonzero(upper | lower)       # rows with a finite bound only (guess, duals)
+            r = np.where(upper[act], u[act], l[act])
+            A_S = A[act]
+            try:
+                mu = np.linalg.solve(A_S @ A_S.T, A_S @ y0 - r)
+            except np.linalg.LinAlgError:             # degenerate active set
+                return None
+            z = y0 - mu @ A_S
+            Az = A @ z
+            if act.size and np.abs(Az[act] - r).max() > tol:    # an ill-conditioned solve
+                return None
+            signed = np.where(upper[act], mu, -mu)
+            if max(float((Az - u).max()), float((l - Az).max())) <= tol and (not act.size or signed.min() >= -tol):
+                duals = np.zeros(self.m)
+                duals[act] = 2.0 * mu
+                return z, duals
+            drop = act[signed < -tol]
+            upper, lower = upper | (Az > u + tol), lower | (Az < l - tol)
+            upper[drop] = lower[drop] = False
+        return None
+
+    def load(self, vals: np.ndarray) -> None:
+        """Copy the matrix data (CSC order) into ``dense``, which the active-set step reads."""
+        self.dense[self.rows, self.cols] = vals
+
+    def guess_active_set(self, l, u, y_hat) -> tuple[np.ndarray, np.ndarray]:
+        """(upper, lower): the rows the point y_hat sits on or violates (its linearisation point);
+        ``dense`` must hold the matrix (:meth:`load`)."""
+        Ay = self.dense @ y_hat
+        return Ay >= u - ACTIVE_SET_TOL, Ay <= l + ACTIVE_SET_TOL
 
     def solve(self, q, vals, l, u, warm):
-        """z or None. ``warm``: a previous z (and duals) to start from."""
+        """(z, duals) or None. ``warm``: a previous (z, duals) of this chunk to start from; then only
+        the rate rows (``u`` and the matrix) changed since OSQP last saw this chunk (``synced``),
+        and only they are sent."""
         cfg = self.cfg
         if cfg.backend == "qpsolvers":
             return self._solve_qpsolvers(q, vals, l, u, warm)
-        import osqp
-
-        if self.solver is None:
-            self.solver = osqp.OSQP()
-            # a feasible warm-started QP takes tens of ADMM iterations; proving a hard QP infeasible
-            # can take thousands, so the hard problem gives up early and the slack problem answers
-            self.solver.setup(self.P, q, sp.csc_matrix((vals, self.rows, self.indptr), shape=(self.m, self.n)), l, u,
-                              verbose=False, polishing=True, eps_abs=cfg.osqp_eps, eps_rel=cfg.osqp_eps,
-                              max_iter=20000 if self.soft else HARD_MAX_ITER, warm_starting=True,
-                              polish_refine_iter=5)
-        else:
+        if warm is None or not self.synced:
             self.solver.update(q=q, l=l, u=u, Ax=vals)
+        else:
+            self.solver.update(u=u, Ax=vals)
+        self.synced = True
         if warm is not None:
             self.solver.warm_start(x=warm[0], y=warm[1])
         res = self.solver.solve(raise_error=False)
@@ -726,40 +847,45 @@ class ChunkProjector:
 
     def __init__(self, cfg: "ConstraintConfig"):
         self.cfg = cfg
-        self.H = cfg.horizon
+        self.H = cfg.projection_horizon   # the projected steps; a chunk may be longer (cfg.horizon)
         self._hard = _QP(self.H, soft=False, cfg=cfg)
         self._soft = _QP(self.H, soft=True, cfg=cfg)
-        self._table_key, self._table_cols, self._table_ref = None, None, None
+        self._table_ref, self._table_consts = None, []
 
-    def _columns(self, table: StageTable) -> dict[str, np.ndarray]:
-        """The table's per-stage columns as numpy (S,), with the strip half-width; cached per table."""
-        key = id(table)
-        if self._table_key != key:
+    def _stage_constants(self, table: StageTable) -> list[tuple | None]:
+        """Per stage of the table, the :class:`ChunkParams` fields before the link (alpha ... dv),
+        None for a non-process stage; cached per table."""
+        if self._table_ref is not table:
             g = table.gather(torch.arange(table.b.numel()))
-            cols = {k: t.detach().cpu().double().numpy() for k, t in g.items()}
-            cols["tol"] = _tolerance(self.cfg, g).detach().cpu().double().numpy()
-            self._table_key, self._table_cols, self._table_ref = key, cols, table
-        return self._table_cols
+            cols = {k: t.detach().cpu().double().tolist() for k, t in g.items()}
+            tol = _tolerance(self.cfg, g).detach().cpu().double().tolist()
+            self._table_consts = [
+                (float(table.alpha), float(table.gamma), cols["b"][s], tol[s], cols["F_min"][s], cols["F_max"][s],
+                 cols["v_min"][s], cols["v_max"][s], cols["dF"][s], cols["dv"][s]) if cols["is_process"][s] else None
+                for s in range(len(tol))]
+            self._table_ref = table
+        return self._table_consts
 
     @property
     def osqp_iterations(self) -> int:
         return self._hard.iterations + self._soft.iterations
 
-    def relaxed(self, a0: np.ndarray, b0: np.ndarray, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray]:
-        """The projection without the rate rows, in closed form (see :func:`project_box_strip`)."""
-        cfg, inf = self.cfg, np.inf
-        lo = (math.log(p.F_min), math.log(p.v_min)) if cfg.use_feasibility else (-inf, -inf)
-        hi = (math.log(p.F_max), math.log(p.v_max)) if cfg.use_feasibility else (inf, inf)
-        c = (p.b - p.tol, p.b + p.tol) if cfg.use_roughness else (-inf, inf)
-        return project_box_strip(a0, b0, p.alpha, p.gamma, c[0], c[1], lo, hi)
+    def relaxed(self, a0: np.ndarray, b0: np.ndarray, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray, bool]:
+        """The projection without the rate rows, in closed form (see :func:`project_box_strip`), and
+        whether the strip missed the bands for some step (then that step is off the strip)."""
+        cfg, inf = self.cfg, math.inf
+        lo, hi = (p.log_lo, p.log_hi) if cfg.use_feasibility else ((-inf, -inf), (inf, inf))
+        c_lo, c_hi = (p.b - p.tol, p.b + p.tol) if cfg.use_roughness else (-inf, inf)
+        return _box_strip(a0, b0, p.alpha, p.gamma, c_lo, c_hi, lo, hi)
 
-    def _may_be_feasible(self, a_r: np.ndarray, b_r: np.ndarray, p: "ChunkParams") -> bool:
+    def _may_be_feasible(self, in_set: float, p: "ChunkParams") -> bool:
         """Cheap necessary conditions for a non-empty Omega (the hard QP is skipped when one fails,
         since OSQP needs many iterations to prove infeasibility): the relaxed projection meets the
-        strip (otherwise the strip misses the bands), and the first step's rate window around the
-        last executed (F_0, v_0), cut by the bands, meets the strip."""
+        strip (``in_set``, its violation of bands ∩ strip, is 0; otherwise the strip misses the
+        bands), and the first step's rate window around the last executed (F_0, v_0), cut by the
+        bands, meets the strip."""
         cfg = self.cfg
-        if cfg.use_roughness and np.max(np.abs(p.alpha * a_r + p.gamma * b_r - p.b) - p.tol) > cfg.feas_tol:
+        if in_set > cfg.feas_tol:
             return False
         if p.linked:
             # the first step's window: bands ∩ rate window around (F_0, v_0), then the strip over it
@@ -780,17 +906,28 @@ class ChunkProjector:
         q, vals, l, u = qp.base(p, y0)
         for it in range(1, cfg.max_sqp_iters + 1):
             qp.linearise(p, y_hat[:H], y_hat[H:], vals, u)
-            out = qp.solve(q, vals, l, u, warm)
+            out = None
+            if not qp.soft and cfg.backend == "osqp":
+                qp.load(vals)
+                if warm is None:
+                    upper, lower = qp.guess_active_set(l, u, y_hat)
+                else:
+                    upper, lower = warm[1] > ACTIVE_SET_TOL, warm[1] < -ACTIVE_SET_TOL
+                out = qp.solve_on_active_set(q, l, u, upper, lower)
+                qp.active_set_hits += out is not None
+            if out is None:
+                out = qp.solve(q, vals, l, u, warm)
             if out is None:
                 return y_best, it
             z, duals = out
             y = z[: 2 * H]
             step = float(np.max(np.abs(y - y_hat)))
             obj = float(((y - y0) ** 2).sum()) + (float(qp.q[2 * H:] @ z[2 * H:]) if qp.soft else 0.0)
+            scale = cfg.sqp_tol * max(obj, 1e-12)
+            if step < cfg.sqp_tol or obj_last - obj <= scale or qp.tangent_gain(p, y_hat, y, duals) <= scale:
+                return y.copy(), it
             y_hat = y_best = y.copy()
             warm = (z, duals) if duals is not None else None
-            if step < cfg.sqp_tol or obj_last - obj <= cfg.sqp_tol * max(obj, 1e-12):
-                break
             obj_last = obj
         return y_best, it
 
@@ -804,67 +941,103 @@ class ChunkProjector:
         b0 = np.log(np.maximum(np.asarray(v0, dtype=float), LOG_FLOOR))
         if a0.shape != (H,) or b0.shape != (H,):
             raise ValueError(f"chunk must have horizon {H}, got {a0.shape}")
-        a_r, b_r = self.relaxed(a0, b0, p)
+        a_r, b_r, missed = self.relaxed(a0, b0, p)
+        in_set = violations(a_r, b_r, p, cfg)[0] if missed else 0.0   # else in bands ∩ strip by construction
         if relaxed_only:
-            no_rates = dataclasses.replace(p, dF=math.inf, dv=math.inf)
-            viol = exact_violation(a_r, b_r, no_rates, cfg)
-            return np.exp(a_r), np.exp(b_r), bool(viol > cfg.feas_tol), viol, 0
-        if not cfg.use_feasibility or exact_violation(a_r, b_r, p, cfg, rates_only=True) <= cfg.feas_tol:
-            viol = exact_violation(a_r, b_r, p, cfg)
+            return np.exp(a_r), np.exp(b_r), bool(in_set > cfg.feas_tol), in_set, 0
+        rates = rate_violation(a_r, b_r, p, cfg)
+        if rates <= cfg.feas_tol:
+            viol = max(in_set, rates)
             return np.exp(a_r), np.exp(b_r), bool(viol > cfg.feas_tol), viol, 0
         y0, y_r = np.concatenate([a0, b0]), np.concatenate([a_r, b_r])
-        y, n_qp = None, 0
-        if self._may_be_feasible(a_r, b_r, p):
+        a = b = None
+        n_qp, viol = 0, math.inf
+        if self._may_be_feasible(in_set, p):
             y, n_qp = self._sequence(self._hard, y0, y_r, p)
-        if y is None or exact_violation(y[:H], y[H:], p, cfg) > cfg.feas_tol:
-            y_soft, n2 = self._sequence(self._soft, y0, y_r if y is None else y, p)
+            if y is not None:
+                a, b, viol = self._clean(y, p)
+        if viol > cfg.feas_tol:    # Omega (or its inner approximation) is empty, or the QP failed
+            y, n2 = self._sequence(self._soft, y0, y_r if a is None else np.concatenate([a, b]), p)
             n_qp += n2
-            y = y_soft if y_soft is not None else y
-        if y is None:    # no QP solved at all: hand back the relaxed projection, flagged
-            return np.exp(a_r), np.exp(b_r), True, exact_violation(a_r, b_r, p, cfg), n_qp
-        a = np.clip(y[:H], math.log(p.F_min), math.log(p.F_max))   # solver round-off stays in the bands
-        b = np.clip(y[H:], math.log(p.v_min), math.log(p.v_max))
-        # remove the solver's round-off from the band and strip rows (a move of ~eps): then the
-        # result is exactly in bands ∩ strip and a second projection returns it unchanged
-        a_c, b_c = self.relaxed(a, b, p)
-        if exact_violation(a_c, b_c, p, cfg) <= cfg.feas_tol:
-            a, b = a_c, b_c
-        viol = exact_violation(a, b, p, cfg)
+            if y is not None:
+                a, b, viol = self._clean(y, p)
+        if a is None:    # no QP solved at all: hand back the relaxed projection, flagged
+            return np.exp(a_r), np.exp(b_r), True, max(in_set, rates), n_qp
         return np.exp(a), np.exp(b), bool(viol > cfg.feas_tol), viol, n_qp
 
+    def _clean(self, y: np.ndarray, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray, float]:
+        """A QP solution y (2H,) clipped to the bands and, if it is still outside the strip by more
+        than round-off (an unpolished solution, ~eps), re-projected onto bands ∩ strip where that
+        keeps it in Omega (a move of ~eps, well inside the rate rows' margin). So the result is in
+        bands ∩ strip and projecting it again returns it unchanged. Returns (log F, log v, exact
+        violation)."""
+        H, cfg = self.H, self.cfg
+        a = y[:H].clip(p.log_lo[0], p.log_hi[0])
+        b = y[H:].clip(p.log_lo[1], p.log_hi[1])
+        in_set, rates = violations(a, b, p, cfg)
+        if in_set > CLEAN_TOL:       # a polished QP solution meets its active rows to ~1e-13 and needs none
+            a_c, b_c, _ = self.relaxed(a, b, p)
+            viol_c = exact_violation(a_c, b_c, p, cfg)
+            if viol_c <= cfg.feas_tol:
+                return a_c, b_c, viol_c
+        return a, b, max(in_set, rates)
+
     # -- a batch
+    def project_arrays(self, F: np.ndarray, v: np.ndarray, plan: "ProjectionPlan", relaxed_only: bool = False):
+        """Project B chunks (B, horizon) of physical F, v (numpy) with ``plan``'s constants: returns
+        (F, v, infeasible, violation, iterations) as numpy arrays. Skipped rows, and the steps past
+        ``projected_steps``, come back as given."""
+        B, T, Hp = F.shape[0], self.cfg.horizon, self.H
+        if F.shape != v.shape or F.ndim != 2 or F.shape[1] != T or B != len(plan.params):
+            raise ValueError(f"F and v must be ({len(plan.params)}, {T}), got {F.shape} and {v.shape}")
+        outF, outv = F.copy(), v.copy()
+        infeasible, viol, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
+        for i, p in enumerate(plan.params):
+            if p is not None:
+                outF[i, :Hp], outv[i, :Hp], infeasible[i], viol[i], iters[i] = self.project_one(
+                    F[i, :Hp], v[i, :Hp], p, relaxed_only)
+        return outF, outv, infeasible, viol, iters
+
     def __call__(self, F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
                  prev: torch.Tensor | None = None, relaxed_only: bool = False) -> ProjectionResult:
         """Project B chunks (B, H) of physical F, v; chunks of non-process stages come back unchanged
         (``relaxed_only``: see :meth:`project_one`)."""
-        if F.shape != v.shape or F.dim() != 2 or F.shape[1] != self.H:
-            raise ValueError(f"F and v must be (B, {self.H}), got {tuple(F.shape)} and {tuple(v.shape)}")
-        B = F.shape[0]
-        cols = self._columns(table)
-        sidx = torch.as_tensor(stage_idx).detach().cpu().long().numpy().reshape(-1)
-        rows = {k: col[sidx] for k, col in cols.items()}
-        tol = rows["tol"]
-        pv = _prev_tensor(prev, B, F).detach().cpu().double().numpy()
-        Fn, vn = F.detach().cpu().double().numpy(), v.detach().cpu().double().numpy()
-        outF, outv = Fn.copy(), vn.copy()
-        infeasible = np.zeros(B, dtype=bool)
-        viol = np.zeros(B)
-        iters = np.zeros(B, dtype=np.int64)
-        skipped = ~rows["is_process"].astype(bool)
-        for i in range(B):
-            if skipped[i]:
-                continue
-            p = ChunkParams(alpha=table.alpha, gamma=table.gamma, b=float(rows["b"][i]), tol=float(tol[i]),
-                            F_min=float(rows["F_min"][i]), F_max=float(rows["F_max"][i]),
-                            v_min=float(rows["v_min"][i]), v_max=float(rows["v_max"][i]),
-                            dF=float(rows["dF"][i]), dv=float(rows["dv"][i]),
-                            F_prev=float(pv[i, 0]), v_prev=float(pv[i, 1]))
-            outF[i], outv[i], infeasible[i], viol[i], iters[i] = self.project_one(Fn[i], vn[i], p, relaxed_only)
-        like = dict(dtype=F.dtype, device=F.device)
-        return ProjectionResult(F=torch.as_tensor(outF, **like), v=torch.as_tensor(outv, **like),
-                                infeasible=torch.as_tensor(infeasible, device=F.device),
-                                violation=torch.as_tensor(viol, **like), iterations=torch.as_tensor(iters),
-                                skipped=torch.as_tensor(skipped, device=F.device))
+        T = self.cfg.horizon
+        if F.shape != v.shape or F.dim() != 2 or F.shape[1] != T:
+            raise ValueError(f"F and v must be (B, {T}), got {tuple(F.shape)} and {tuple(v.shape)}")
+        plan = ProjectionPlan(self, stage_idx, table, prev)
+        out = self.project_arrays(F.detach().cpu().double().numpy(), v.detach().cpu().double().numpy(), plan,
+                                  relaxed_only)
+        return plan.result(*out, like=F)
+
+
+class ProjectionPlan:
+    """One batch's projection constants: a :class:`ChunkParams` per chunk (None for a chunk of a
+    non-process stage, which is skipped), from the stage rows and the link to the last executed
+    step. Built once per sampled chunk, like :class:`GuidancePlan`, and reused at every projected
+    denoising step of it."""
+
+    def __init__(self, projector: ChunkProjector, stage_idx: torch.Tensor, table: StageTable,
+                 prev: torch.Tensor | None = None):
+        consts = projector._stage_constants(table)
+        sidx = torch.as_tensor(stage_idx).detach().cpu().long().reshape(-1).tolist()
+        B = len(sidx)
+        if prev is None:
+            links = [(math.nan, math.nan)] * B
+        else:
+            links = _prev_tensor(prev, B, torch.zeros(1, dtype=torch.float64)).detach().cpu().tolist()
+        self.params = [None if consts[s] is None else ChunkParams(*consts[s], *link) for s, link in zip(sidx, links)]
+        self.skipped = np.array([p is None for p in self.params], dtype=bool)
+
+    def result(self, F, v, infeasible, viol, iters, like: torch.Tensor) -> ProjectionResult:
+        """The numpy outputs of :meth:`ChunkProjector.project_arrays` as a :class:`ProjectionResult`."""
+        def t(a):
+            return torch.from_numpy(a).to(like.device)
+
+        kw = dict(dtype=like.dtype, device=like.device)
+        return ProjectionResult(F=torch.from_numpy(F).to(**kw), v=torch.from_numpy(v).to(**kw),
+                                infeasible=t(infeasible), violation=torch.from_numpy(viol).to(**kw),
+                                iterations=torch.from_numpy(iters), skipped=t(self.skipped))
 
 
 _PROJECTORS: dict[tuple, ChunkProjector] = {}
@@ -882,14 +1055,25 @@ def project_chunk(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, tab
 
 def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
                     projector: ChunkProjector, prev: torch.Tensor | None = None,
-                    layout: ActionLayout = ActionLayout(), relaxed_only: bool = False) -> tuple[torch.Tensor, ProjectionResult]:
+                    layout: ActionLayout = ActionLayout(), relaxed_only: bool = False,
+                    plan: ProjectionPlan | None = None,
+                    with_result: bool = True) -> tuple[torch.Tensor, ProjectionResult | None]:
     """Project the F, v columns of a normalised chunk x (B, H, A) and write them back normalised
-    (other columns untouched; x is not modified in place; ``relaxed_only``: bands ∩ strip only)."""
-    phys = normaliser.unnormalize(x)
-    res = projector(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, prev, relaxed_only)
-    phys = phys.clone()
-    phys[..., layout.force], phys[..., layout.feed] = res.F.to(phys), res.v.to(phys)
-    out = x.clone()
-    y = normaliser.normalize(phys)
-    out[..., layout.force], out[..., layout.feed] = y[..., layout.force], y[..., layout.feed]
-    return out, res
+    (other columns and skipped chunks untouched; x is not modified in place; ``relaxed_only``:
+    bands ∩ strip only). The normaliser must be affine per column (:func:`affine_columns`). Pass
+    ``plan`` to reuse one across the projected steps of a chunk; ``with_result=False`` returns None
+    for the diagnostics."""
+    B, H, A = x.shape
+    plan = plan or ProjectionPlan(projector, stage_idx, table, prev)
+    f, fv = layout.force, layout.feed
+    lo, half = affine_columns(normaliser, layout, A)
+    xn = x.detach().cpu().numpy()                                # (B, H, A) normalised; a view
+    outF, outv, infeasible, viol, iters = projector.project_arrays(lo[0] + (xn[..., f] + 1.0) * half[0],
+                                                                   lo[1] + (xn[..., fv] + 1.0) * half[1],
+                                                                   plan, relaxed_only)
+    out = x.detach().cpu().clone()
+    on = out.numpy()
+    keep = slice(None) if not plan.skipped.any() else ~plan.skipped   # skipped chunks keep their exact values
+    on[keep, :, f] = (outF[keep] - lo[0]) / half[0] - 1.0
+    on[keep, :, fv] = (outv[keep] - lo[1]) / half[1] - 1.0
+    return out.to(x.device), plan.result(outF, outv, infeasible, viol, iters, like=x) if with_result else None
