@@ -282,8 +282,12 @@ class SRDPPolicy(DiffusionPolicy):
         guide = project = None
         timing = dict(guidance_s=0.0, projection_s=0.0, guidance_calls=0, projection_calls=0)
         if constrained:
+            t0 = time.perf_counter()     # each plan's set-up counts towards its own time
             plan = GuidancePlan(stage, table, cc, B, cc.horizon, prev, rows)
+            t1 = time.perf_counter()
             projection_plan = ProjectionPlan(self.projector, stage, table, prev)
+            timing["guidance_s"] += t1 - t0
+            timing["projection_s"] += time.perf_counter() - t1
 
             def guide(k, x, x0):
                 t0 = time.perf_counter()

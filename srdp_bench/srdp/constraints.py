@@ -67,10 +67,13 @@ from typing import Literal, Protocol
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import qr
+from scipy.linalg.lapack import dposv
 import torch
 
 from srdp_bench.process_model import LOG_FLOOR, StageTable
 
+LOG_FLOOR_LOG = math.log(LOG_FLOOR)
 OSQP_SOLVED = (1, 2)   # OSQP status_val: solved, solved inaccurate
 SLACK_CURVATURE = 1.0  # quadratic weight on the slacks (next to the L1 weight, see _QP)
 HARD_MAX_ITER = 500   # ADMM iterations before the hard QP is taken as infeasible (the slack QP then runs)
@@ -143,9 +146,11 @@ class ConstraintConfig:
     d <= 3); larger values make ADMM slower (measured: 1e3 doubles the fallback's iterations)."""
     max_sqp_iters: int = 10
     """Most QPs of the convex-concave sequence per chunk and problem (rate rows re-linearised each time)."""
-    sqp_tol: float = 1e-6
-    """Stop the sequence when the objective fell by less than this fraction in a QP, or no log
-    variable moved more than this (every iterate already meets the exact rate limits)."""
+    sqp_tol: float = 1e-5
+    """Stop the sequence when re-linearising can gain less than this fraction of the objective (the
+    first-order estimate of :meth:`_QP.tangent_gain`), when the objective fell by less than this
+    fraction in a QP, or when no log variable moved more than this. Every iterate already meets the
+    exact rate limits; 1e-5 is the order of the rate rows' margin (``RATE_MARGIN`` x osqp_eps)."""
     feas_tol: float = 1e-4
     """A projected chunk is infeasible when an exact constraint is violated by more than this
     (log Ra for the band, relative to the band edge for bounds, fraction of r dt for rates)."""
@@ -477,44 +482,77 @@ class ChunkParams:
         object.__setattr__(self, "linked", math.isfinite(self.F_prev) and math.isfinite(self.v_prev))
 
 
-def _rate_excess(x: np.ndarray, x_prev: float, d: float, linked: bool) -> float:
+def _tangents(x: list[float], d: float) -> tuple[list[float], list[float], list[float]]:
+    """phi(x) = log(e^x + d) (convex, increasing), its slope e^x / (e^x + d) and the tangent's
+    intercept phi - slope x, at each x."""
+    phi, slope, icpt = [], [], []
+    for xi in x:
+        e = math.exp(xi)
+        f, k = math.log(e + d), e / (e + d)
+        phi.append(f), slope.append(k), icpt.append(f - k * xi)
+    return phi, slope, icpt
+
+
+# The per-step routines below work on plain lists of floats: a chunk has 8-16 steps, and for
+# vectors that short a Python loop costs less than numpy's per-call overhead (measured: the box-strip
+# projection of 8 steps takes 12 us as lists against 24 us in numpy, and 31 against 80 us right
+# after a denoiser pass, when numpy's code is out of the CPU caches, as it is in a policy's loop).
+
+def _floats(x) -> list[float]:
+    return x.tolist() if isinstance(x, np.ndarray) else [float(e) for e in x]
+
+
+def _logs(x: list[float]) -> list[float]:
+    """log of each value floored at LOG_FLOOR (a NaN counts as the floor)."""
+    return [math.log(e) if e > LOG_FLOOR else LOG_FLOOR_LOG for e in x]
+
+
+def _exps(x: list[float]) -> list[float]:
+    return [math.exp(e) for e in x]
+
+
+def _rate_excess(x: list[float], x_prev: float, d: float, linked: bool) -> float:
     """Largest |x_t - x_{t-1}| / d - 1 over the chunk (t = 1 against x_prev when linked)."""
-    worst = float(np.abs(x[1:] - x[:-1]).max()) if x.size > 1 else 0.0
+    worst = max((abs(x[t] - x[t - 1]) for t in range(1, len(x))), default=0.0)
     if linked:
-        worst = max(worst, abs(float(x[0]) - x_prev))
+        worst = max(worst, abs(x[0] - x_prev))
     return worst / d - 1.0
 
 
-def violations(a: np.ndarray, b: np.ndarray, p: ChunkParams, cfg: ConstraintConfig) -> tuple[float, float]:
-    """Largest violations at log F = a, log v = b (H,) of (bands ∩ roughness strip, rate limits),
-    each 0 when met: the strip in log Ra, bounds relative to the band edge, rates as a fraction of
-    r dt."""
-    in_set = 0.0
-    if cfg.use_roughness:
-        in_set = max(in_set, float(np.abs(p.alpha * a + p.gamma * b - p.b).max()) - p.tol)
-    if not cfg.use_feasibility:
-        return in_set, 0.0
-    F, v = np.exp(a), np.exp(b)
-    in_set = max(in_set, (p.F_min - float(F.min())) / p.F_min, (float(F.max()) - p.F_max) / p.F_min,
-                 (p.v_min - float(v.min())) / p.v_min, (float(v.max()) - p.v_max) / p.v_min)
-    return in_set, _rates(F, v, p)
-
-
-def _rates(F: np.ndarray, v: np.ndarray, p: ChunkParams) -> float:
+def _rates(F: list[float], v: list[float], p: ChunkParams) -> float:
     return max(0.0, _rate_excess(F, p.F_prev, p.dF, p.linked), _rate_excess(v, p.v_prev, p.dv, p.linked))
 
 
-def rate_violation(a: np.ndarray, b: np.ndarray, p: ChunkParams, cfg: ConstraintConfig) -> float:
+def violations(a, b, p: ChunkParams, cfg: ConstraintConfig) -> tuple[float, float]:
+    """Largest violations at log F = a, log v = b (H,) of (bands ∩ roughness strip, rate limits),
+    each 0 when met: the strip in log Ra, bounds relative to the band edge, rates as a fraction of
+    r dt."""
+    a, b = _floats(a), _floats(b)
+    in_set = 0.0
+    if cfg.use_roughness:
+        al, ga, c = p.alpha, p.gamma, p.b
+        in_set = max(in_set, max(abs(al * x + ga * y - c) for x, y in zip(a, b)) - p.tol)
+    if not cfg.use_feasibility:
+        return in_set, 0.0
+    F, v = [math.exp(x) for x in a], [math.exp(x) for x in b]
+    in_set = max(in_set, (p.F_min - min(F)) / p.F_min, (max(F) - p.F_max) / p.F_min,
+                 (p.v_min - min(v)) / p.v_min, (max(v) - p.v_max) / p.v_min)
+    return in_set, _rates(F, v, p)
+
+
+def rate_violation(a, b, p: ChunkParams, cfg: ConstraintConfig) -> float:
     """The rate-limit part of :func:`violations` alone."""
-    return _rates(np.exp(a), np.exp(b), p) if cfg.use_feasibility else 0.0
+    if not cfg.use_feasibility:
+        return 0.0
+    return _rates([math.exp(x) for x in _floats(a)], [math.exp(x) for x in _floats(b)], p)
 
 
-def exact_violation(a: np.ndarray, b: np.ndarray, p: ChunkParams, cfg: ConstraintConfig,
-                    rates_only: bool = False) -> float:
+def exact_violation(a, b, p: ChunkParams, cfg: ConstraintConfig, rates_only: bool = False) -> float:
     """Largest violation of the exact constraints at log F = a, log v = b (H,) (see
     :func:`violations`; ``rates_only``: the rate limits alone)."""
-    in_set, rates = violations(a, b, p, cfg)
-    return rates if rates_only else max(in_set, rates)
+    if rates_only:
+        return rate_violation(a, b, p, cfg)
+    return max(violations(a, b, p, cfg))
 
 
 def _strip_segment(alpha: float, gamma: float, c: float, lo: tuple[float, float], hi: tuple[float, float]):
@@ -548,41 +586,45 @@ def project_box_strip(a0, b0, alpha: float, gamma: float, c_lo: float, c_hi: flo
     nearest the strip (along a zero component of n, y0 clipped). Bounds may be infinite (no box:
     the plain strip projection).
     """
-    a, b, _ = _box_strip(np.asarray(a0, dtype=float), np.asarray(b0, dtype=float), alpha, gamma, c_lo, c_hi,
-                         (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
-    return a, b
+    a0, b0 = np.asarray(a0, dtype=float), np.asarray(b0, dtype=float)
+    a, b, _ = _box_strip(a0.ravel().tolist(), b0.ravel().tolist(), float(alpha), float(gamma), float(c_lo),
+                         float(c_hi), (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1])))
+    return np.array(a).reshape(a0.shape), np.array(b).reshape(b0.shape)
 
 
-def _box_strip(a0: np.ndarray, b0: np.ndarray, alpha: float, gamma: float, c_lo: float, c_hi: float,
-               lo: tuple[float, float], hi: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, bool]:
-    """:func:`project_box_strip` on float arrays, plus whether the strip's line missed the box."""
-    a, b = a0.clip(lo[0], hi[0]), b0.clip(lo[1], hi[1])
+def _box_strip(a0: list[float], b0: list[float], alpha: float, gamma: float, c_lo: float, c_hi: float,
+               lo: tuple[float, float], hi: tuple[float, float]) -> tuple[list[float], list[float], bool]:
+    """:func:`project_box_strip` on lists of floats, plus whether the strip's line missed the box."""
+    (lo_a, lo_b), (hi_a, hi_b) = lo, hi
+    a = [lo_a if x < lo_a else hi_a if x > hi_a else x for x in a0]
+    b = [lo_b if x < lo_b else hi_b if x > hi_b else x for x in b0]
     missed = False
     if alpha == 0.0 and gamma == 0.0:
         return a, b, missed
-    s = alpha * a + gamma * b
-    for side, c in ((1.0, c_hi), (-1.0, c_lo)):
-        act = s > c if side > 0 else s < c
-        if not act.any():
+    segments = {}
+    for t in range(len(a)):
+        s = alpha * a[t] + gamma * b[t]
+        if s > c_hi:
+            side, c = 1.0, c_hi
+        elif s < c_lo:
+            side, c = -1.0, c_lo
+        else:
             continue
-        pa, pb, ua, ub, t_lo, t_hi = _strip_segment(alpha, gamma, c, lo, hi)
+        seg = segments.get(side)
+        if seg is None:
+            seg = segments[side] = _strip_segment(alpha, gamma, c, lo, hi)
+        pa, pb, ua, ub, t_lo, t_hi = seg
         if t_lo <= t_hi:
-            t = (ua * a0[act] + ub * b0[act]).clip(t_lo, t_hi)
-            a[act] = (pa + t * ua).clip(lo[0], hi[0])
-            b[act] = (pb + t * ub).clip(lo[1], hi[1])
+            u = min(max(ua * a0[t] + ub * b0[t], t_lo), t_hi)
+            a[t] = min(max(pa + u * ua, lo_a), hi_a)
+            b[t] = min(max(pb + u * ub, lo_b), hi_b)
         else:  # least violation: minimise side * n . y over the box
             missed = True
             if alpha != 0.0:
-                a[act] = lo[0] if side * alpha > 0 else hi[0]
+                a[t] = lo_a if side * alpha > 0 else hi_a
             if gamma != 0.0:
-                b[act] = lo[1] if side * gamma > 0 else hi[1]
+                b[t] = lo_b if side * gamma > 0 else hi_b
     return a, b, missed
-
-
-def _phi(x: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
-    """phi(x) = log(e^x + d) (convex, increasing) and its slope e^x / (e^x + d)."""
-    e = np.exp(x)
-    return np.log(e + d), e / (e + d)
 
 
 class _QP:
@@ -664,7 +706,10 @@ class _QP:
         for var, base in (("a", 0), ("b", H)):
             prev = np.flatnonzero(kd == f"slope_prev_{var}")     # up row t: -phi'(x_{t-1}^) at x_{t-1}
             cur = np.flatnonzero(kd == f"slope_cur_{var}")       # down row t: -phi'(x_t^) at x_t
-            self.k_slope[var] = (prev, self.cols[prev] - base, cur, self.cols[cur] - base)
+            self.k_slope[var] = (prev, (self.cols[prev] - base).tolist(), cur, (self.cols[cur] - base).tolist())
+        # every rate row's slope slots and right-hand sides, in the order linearise() writes them
+        self.k_rate = np.concatenate([np.concatenate([self.k_slope[v][0], self.k_slope[v][2]]) for v in ("a", "b")])
+        self.r_rate = np.concatenate([np.concatenate([self.r_up[v][1:], self.r_dn[v][1:]]) for v in ("a", "b")])
         # slacks: L1 weight (exact penalty) plus a small quadratic term, which keeps the problem
         # strongly convex; ADMM then needs far fewer iterations, and a slack is still 0 unless its
         # row's multiplier exceeds the L1 weight
@@ -674,6 +719,7 @@ class _QP:
         if soft:
             self.q[2 * H:] = cfg.slack_weight
         self.solver = self._setup_osqp() if cfg.backend == "osqp" else None
+        self._stage_rows: dict[tuple, tuple] = {}   # per stage: (A data, l, u) before the rate rows
         self.active_set_hits = 0  # QPs answered by solve_on_active_set (diagnostics)
         self.synced = False      # OSQP holds this chunk's q and l (set by base() for a new chunk)
         self.dense = np.zeros((self.m, self.n))   # A as a dense array, for solve_on_active_set
@@ -694,12 +740,9 @@ class _QP:
                      polish_refine_iter=5, check_termination=OSQP_CHECK_EVERY)
         return solver
 
-    def base(self, p: "ChunkParams", y0: np.ndarray):
-        """(q, A data, l, u) of chunk ``p`` with the rate rows' numbers still unset."""
+    def _rows_of(self, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A data, l, u) of a stage's strip and band rows (the same for all its chunks)."""
         H, cfg, inf = self.H, self.cfg, np.inf
-        self.synced = False
-        q = self.q.copy()
-        q[: 2 * H] = -2.0 * y0
         vals = self.vals0.copy()
         vals[self.k_alpha], vals[self.k_gamma] = p.alpha, p.gamma
         l, u = np.full(self.m, -inf), np.full(self.m, inf)
@@ -708,26 +751,41 @@ class _QP:
         if cfg.use_feasibility:
             l[self.r_box[:H]], u[self.r_box[:H]] = p.log_lo[0], p.log_hi[0]
             l[self.r_box[H:]], u[self.r_box[H:]] = p.log_lo[1], p.log_hi[1]
-            for var, d, x0 in (("a", p.dF, p.F_prev), ("b", p.dv, p.v_prev)):
-                if p.linked:
-                    u[self.r_up[var][0]] = math.log(x0 + d) - self.margin
-                    if x0 > d:
-                        u[self.r_dn[var][0]] = -math.log(x0 - d) - self.margin
         if self.soft:
             l[self.r_slack] = 0.0
+        return vals, l, u
+
+    def base(self, p: "ChunkParams", y0: np.ndarray):
+        """(q, A data, l, u) of chunk ``p`` with the rate rows' numbers still unset."""
+        H, cfg = self.H, self.cfg
+        self.synced = False
+        q = self.q.copy()
+        q[: 2 * H] = -2.0 * y0
+        key = (p.alpha, p.gamma, p.b, p.tol, p.log_lo, p.log_hi)
+        if key not in self._stage_rows:
+            self._stage_rows[key] = self._rows_of(p)
+        vals, l, u = (arr.copy() for arr in self._stage_rows[key])
+        if cfg.use_feasibility and p.linked:
+            for var, d, x0, box in (("a", p.dF, p.F_prev, self.r_box[0]), ("b", p.dv, p.v_prev, self.r_box[H])):
+                hi = math.log(x0 + d) - self.margin
+                lo = math.log(x0 - d) + self.margin if x0 > d else -math.inf
+                if self.soft:           # the link rows, with their slacks
+                    u[self.r_up[var][0]], u[self.r_dn[var][0]] = hi, -lo
+                else:                   # the link is a bound on step 1: tighten its band row (one row, not two parallel ones)
+                    l[box], u[box] = max(l[box], lo), min(u[box], hi)
         return q, vals, l, u
 
-    def linearise(self, p: "ChunkParams", a_hat: np.ndarray, b_hat: np.ndarray, vals: np.ndarray, u: np.ndarray):
-        """Set the rate rows' numbers (in place) for the tangents at (a_hat, b_hat)."""
+    def linearise(self, p: "ChunkParams", a_hat, b_hat, vals: np.ndarray, u: np.ndarray):
+        """Set the rate rows' numbers (in place) for the tangents at (a_hat, b_hat) (H each)."""
         if not self.cfg.use_feasibility:
             return
+        m, slots, rhs = self.margin, [], []
         for var, hat, d in (("a", a_hat, p.dF), ("b", b_hat, p.dv)):
-            ph, dph = _phi(hat, d)
-            kp, tp, kc, tc = self.k_slope[var]
-            vals[kp], vals[kc] = -dph[tp], -dph[tc]
-            c = ph - dph * hat
-            u[self.r_up[var][1:]] = c[:-1] - self.margin
-            u[self.r_dn[var][1:]] = c[1:] - self.margin
+            _, slope, icpt = _tangents(_floats(hat), d)
+            _, tp, _, tc = self.k_slope[var]
+            slots += [-slope[t] for t in tp] + [-slope[t] for t in tc]
+            rhs += [c - m for c in icpt[:-1]] + [c - m for c in icpt[1:]]
+        vals[self.k_rate], u[self.r_rate] = slots, rhs       # one assignment each (a short chunk: overhead dominates)
 
     def tangent_gain(self, p: "ChunkParams", y_hat: np.ndarray, y: np.ndarray, duals: np.ndarray | None) -> float:
         """First-order estimate of how much the objective can still fall by re-linearising at y, the
@@ -737,12 +795,15 @@ class _QP:
         if duals is None:
             return math.inf
         H, gain = self.H, 0.0
-        for var, d, xh, x in (("a", p.dF, y_hat[:H], y[:H]), ("b", p.dv, y_hat[H:], y[H:])):
-            ph, dph = _phi(xh, d)
-            delta = np.log(np.exp(x) + d) - ph - dph * (x - xh)        # (H,) at each linearisation point
-            mu_up = np.maximum(duals[self.r_up[var][1:]], 0.0)        # up row t uses step t-1's point
-            mu_dn = np.maximum(duals[self.r_dn[var][1:]], 0.0)        # down row t uses step t's point
-            gain += float(mu_up @ delta[:-1] + mu_dn @ delta[1:])
+        yh, yy, du = y_hat.tolist(), y.tolist(), duals.tolist()
+        for var, d, off in (("a", p.dF, 0), ("b", p.dv, H)):
+            up, dn = self.r_up[var].tolist(), self.r_dn[var].tolist()
+            for t in range(1, H):
+                # up row t is linearised at step t - 1, down row t at step t
+                for mu, i in ((du[up[t]], off + t - 1), (du[dn[t]], off + t)):
+                    if mu > 0.0:
+                        e, eh = math.exp(yy[i]), math.exp(yh[i])
+                        gain += mu * (math.log(e + d) - math.log(eh + d) - eh / (eh + d) * (yy[i] - yh[i]))
         return gain
 
     def solve_on_active_set(self, q, l, u, upper: np.ndarray, lower: np.ndarray,
@@ -754,8 +815,9 @@ class _QP:
         A_S y0 - r_S, y0 = -q/2) and stops when z meets every row and the duals 2 mu have the right
         signs: these are the KKT conditions of this convex QP, so z is then its solution. Otherwise
         the rows z violates join the set and the rows with a wrong-signed dual leave it (a
-        primal-dual active-set step), for up to ``rounds`` rounds; None if that does not settle
-        (the caller then runs OSQP). With a good guess (the previous QP's active set, or the rows
+        primal-dual active-set step; dependent rows, as at a corner of the bands and the strip,
+        leave it as well, found by a pivoted QR), for up to ``rounds`` rounds; None if that does
+        not settle (the caller then runs OSQP). With a good guess (the previous QP's active set, or the rows
         the linearisation point sits on or violates) this is OSQP's polishing step without the
         ADMM iterations and the matrix factorisation. Hard problem only (no slacks); ``dense`` must
         hold the QP's matrix (:meth:`load`)."""
@@ -766,12 +828,19 @@ class _QP:
         for _ in range(rounds):
             act = np.flatnonzero(upper | lower)       # rows with a finite bound only (guess, duals)
             r = np.where(upper[act], u[act], l[act])
-            A_S = A[act]
-            try:
-                mu = np.linalg.solve(A_S @ A_S.T, A_S @ y0 - r)
-            except np.linalg.LinAlgError:             # degenerate active set
-                return None
-            z = y0 - mu @ A_S
+            if act.size:
+                A_S = A[act]
+                _, mu, info = dposv(A_S @ A_S.T, A_S @ y0 - r)    # Cholesky: the Gram matrix is SPD
+                if info != 0:          # unless the rows are dependent (a corner): keep an independent subset
+                    _, R, piv = qr(A_S.T, mode="economic", pivoting=True)
+                    rank = int((np.abs(np.diag(R)) > 1e-9 * abs(R[0, 0])).sum())
+                    dependent = act[piv[rank:]]
+                    upper, lower = upper.copy(), lower.copy()
+                    upper[dependent] = lower[dependent] = False    # still checked as rows below
+                    continue
+                z = y0 - mu @ A_S
+            else:
+                mu, z = r, y0
             Az = A @ z
             if act.size and np.abs(Az[act] - r).max() > tol:    # an ill-conditioned solve
                 return None
@@ -870,13 +939,14 @@ class ChunkProjector:
     def osqp_iterations(self) -> int:
         return self._hard.iterations + self._soft.iterations
 
-    def relaxed(self, a0: np.ndarray, b0: np.ndarray, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray, bool]:
-        """The projection without the rate rows, in closed form (see :func:`project_box_strip`), and
-        whether the strip missed the bands for some step (then that step is off the strip)."""
+    def relaxed(self, a0, b0, p: "ChunkParams") -> tuple[list[float], list[float], bool]:
+        """The projection of log F = a0, log v = b0 (H each) without the rate rows, in closed form
+        (see :func:`project_box_strip`), and whether the strip missed the bands for some step (then
+        that step is off the strip)."""
         cfg, inf = self.cfg, math.inf
         lo, hi = (p.log_lo, p.log_hi) if cfg.use_feasibility else ((-inf, -inf), (inf, inf))
         c_lo, c_hi = (p.b - p.tol, p.b + p.tol) if cfg.use_roughness else (-inf, inf)
-        return _box_strip(a0, b0, p.alpha, p.gamma, c_lo, c_hi, lo, hi)
+        return _box_strip(_floats(a0), _floats(b0), p.alpha, p.gamma, c_lo, c_hi, lo, hi)
 
     def _may_be_feasible(self, in_set: float, p: "ChunkParams") -> bool:
         """Cheap necessary conditions for a non-empty Omega (the hard QP is skipped when one fails,
@@ -921,8 +991,9 @@ class ChunkProjector:
                 return y_best, it
             z, duals = out
             y = z[: 2 * H]
-            step = float(np.max(np.abs(y - y_hat)))
-            obj = float(((y - y0) ** 2).sum()) + (float(qp.q[2 * H:] @ z[2 * H:]) if qp.soft else 0.0)
+            yl = y.tolist()
+            step = max(abs(e - f) for e, f in zip(yl, y_hat.tolist()))
+            obj = sum((e - f) ** 2 for e, f in zip(yl, y0.tolist())) + (float(qp.q[2 * H:] @ z[2 * H:]) if qp.soft else 0.0)
             scale = cfg.sqp_tol * max(obj, 1e-12)
             if step < cfg.sqp_tol or obj_last - obj <= scale or qp.tangent_gain(p, y_hat, y, duals) <= scale:
                 return y.copy(), it
@@ -936,20 +1007,26 @@ class ChunkProjector:
         """Project one chunk (H,) of physical F0, v0: returns (F, v, infeasible, violation, QPs solved).
         ``relaxed_only``: onto bands ∩ strip only (step 1 of the class docstring; the rate rows are
         not part of the set, nor of the reported violation)."""
+        F0, v0 = np.asarray(F0, dtype=float), np.asarray(v0, dtype=float)
+        if F0.shape != (self.H,) or v0.shape != (self.H,):
+            raise ValueError(f"chunk must have horizon {self.H}, got {F0.shape}")
+        F, v, infeasible, viol, n_qp = self._project(F0.tolist(), v0.tolist(), p, relaxed_only)
+        return np.array(F), np.array(v), infeasible, viol, n_qp
+
+    def _project(self, F0: list[float], v0: list[float], p: "ChunkParams",
+                 relaxed_only: bool = False) -> tuple[list[float], list[float], bool, float, int]:
+        """:meth:`project_one` on lists of floats (H each), returning lists."""
         cfg, H = self.cfg, self.H
-        a0 = np.log(np.maximum(np.asarray(F0, dtype=float), LOG_FLOOR))
-        b0 = np.log(np.maximum(np.asarray(v0, dtype=float), LOG_FLOOR))
-        if a0.shape != (H,) or b0.shape != (H,):
-            raise ValueError(f"chunk must have horizon {H}, got {a0.shape}")
+        a0, b0 = _logs(F0), _logs(v0)
         a_r, b_r, missed = self.relaxed(a0, b0, p)
         in_set = violations(a_r, b_r, p, cfg)[0] if missed else 0.0   # else in bands ∩ strip by construction
         if relaxed_only:
-            return np.exp(a_r), np.exp(b_r), bool(in_set > cfg.feas_tol), in_set, 0
+            return _exps(a_r), _exps(b_r), bool(in_set > cfg.feas_tol), in_set, 0
         rates = rate_violation(a_r, b_r, p, cfg)
         if rates <= cfg.feas_tol:
             viol = max(in_set, rates)
-            return np.exp(a_r), np.exp(b_r), bool(viol > cfg.feas_tol), viol, 0
-        y0, y_r = np.concatenate([a0, b0]), np.concatenate([a_r, b_r])
+            return _exps(a_r), _exps(b_r), bool(viol > cfg.feas_tol), viol, 0
+        y0, y_r = np.array(a0 + b0), np.array(a_r + b_r)
         a = b = None
         n_qp, viol = 0, math.inf
         if self._may_be_feasible(in_set, p):
@@ -957,23 +1034,25 @@ class ChunkProjector:
             if y is not None:
                 a, b, viol = self._clean(y, p)
         if viol > cfg.feas_tol:    # Omega (or its inner approximation) is empty, or the QP failed
-            y, n2 = self._sequence(self._soft, y0, y_r if a is None else np.concatenate([a, b]), p)
+            y, n2 = self._sequence(self._soft, y0, y_r if a is None else np.array(a + b), p)
             n_qp += n2
             if y is not None:
                 a, b, viol = self._clean(y, p)
         if a is None:    # no QP solved at all: hand back the relaxed projection, flagged
-            return np.exp(a_r), np.exp(b_r), True, max(in_set, rates), n_qp
-        return np.exp(a), np.exp(b), bool(viol > cfg.feas_tol), viol, n_qp
+            return _exps(a_r), _exps(b_r), True, max(in_set, rates), n_qp
+        return _exps(a), _exps(b), bool(viol > cfg.feas_tol), viol, n_qp
 
-    def _clean(self, y: np.ndarray, p: "ChunkParams") -> tuple[np.ndarray, np.ndarray, float]:
+    def _clean(self, y: np.ndarray, p: "ChunkParams") -> tuple[list[float], list[float], float]:
         """A QP solution y (2H,) clipped to the bands and, if it is still outside the strip by more
         than round-off (an unpolished solution, ~eps), re-projected onto bands ∩ strip where that
         keeps it in Omega (a move of ~eps, well inside the rate rows' margin). So the result is in
         bands ∩ strip and projecting it again returns it unchanged. Returns (log F, log v, exact
         violation)."""
         H, cfg = self.H, self.cfg
-        a = y[:H].clip(p.log_lo[0], p.log_hi[0])
-        b = y[H:].clip(p.log_lo[1], p.log_hi[1])
+        (lo_a, lo_b), (hi_a, hi_b) = p.log_lo, p.log_hi
+        yl = y.tolist()
+        a = [min(max(x, lo_a), hi_a) for x in yl[:H]]
+        b = [min(max(x, lo_b), hi_b) for x in yl[H:]]
         in_set, rates = violations(a, b, p, cfg)
         if in_set > CLEAN_TOL:       # a polished QP solution meets its active rows to ~1e-13 and needs none
             a_c, b_c, _ = self.relaxed(a, b, p)
@@ -994,8 +1073,8 @@ class ChunkProjector:
         infeasible, viol, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
         for i, p in enumerate(plan.params):
             if p is not None:
-                outF[i, :Hp], outv[i, :Hp], infeasible[i], viol[i], iters[i] = self.project_one(
-                    F[i, :Hp], v[i, :Hp], p, relaxed_only)
+                outF[i, :Hp], outv[i, :Hp], infeasible[i], viol[i], iters[i] = self._project(
+                    F[i, :Hp].tolist(), v[i, :Hp].tolist(), p, relaxed_only)
         return outF, outv, infeasible, viol, iters
 
     def __call__(self, F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
@@ -1020,14 +1099,26 @@ class ProjectionPlan:
     def __init__(self, projector: ChunkProjector, stage_idx: torch.Tensor, table: StageTable,
                  prev: torch.Tensor | None = None):
         consts = projector._stage_constants(table)
-        sidx = torch.as_tensor(stage_idx).detach().cpu().long().reshape(-1).tolist()
+        sidx = [int(e) for e in (stage_idx.reshape(-1).tolist() if isinstance(stage_idx, torch.Tensor)
+                                 else np.ravel(stage_idx).tolist())]
         B = len(sidx)
         if prev is None:
             links = [(math.nan, math.nan)] * B
         else:
-            links = _prev_tensor(prev, B, torch.zeros(1, dtype=torch.float64)).detach().cpu().tolist()
+            links = prev.tolist() if isinstance(prev, torch.Tensor) else np.asarray(prev, dtype=float).tolist()
+            if len(links) != B or any(len(row) != 2 for row in links):
+                raise ValueError(f"prev must be (B, 2) = ({B}, 2) of (F_0, v_0), got {tuple(np.shape(links))}")
         self.params = [None if consts[s] is None else ChunkParams(*consts[s], *link) for s, link in zip(sidx, links)]
         self.skipped = np.array([p is None for p in self.params], dtype=bool)
+        self._affine_of, self._affine = None, None
+
+    def affine(self, normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[float, float, float, float]:
+        """(lo_F, half_F, lo_v, half_v) of :func:`affine_columns` as floats (kept for the chunk)."""
+        if self._affine_of != (id(normaliser), layout, A):
+            lo, half = affine_columns(normaliser, layout, A)
+            self._affine_of, self._affine = (id(normaliser), layout, A), (float(lo[0]), float(half[0]),
+                                                                           float(lo[1]), float(half[1]))
+        return self._affine
 
     def result(self, F, v, infeasible, viol, iters, like: torch.Tensor) -> ProjectionResult:
         """The numpy outputs of :meth:`ChunkProjector.project_arrays` as a :class:`ProjectionResult`."""
@@ -1063,17 +1154,29 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
     bands ∩ strip only). The normaliser must be affine per column (:func:`affine_columns`). Pass
     ``plan`` to reuse one across the projected steps of a chunk; ``with_result=False`` returns None
     for the diagnostics."""
-    B, H, A = x.shape
+    B, T, A = x.shape
     plan = plan or ProjectionPlan(projector, stage_idx, table, prev)
-    f, fv = layout.force, layout.feed
-    lo, half = affine_columns(normaliser, layout, A)
-    xn = x.detach().cpu().numpy()                                # (B, H, A) normalised; a view
-    outF, outv, infeasible, viol, iters = projector.project_arrays(lo[0] + (xn[..., f] + 1.0) * half[0],
-                                                                   lo[1] + (xn[..., fv] + 1.0) * half[1],
-                                                                   plan, relaxed_only)
-    out = x.detach().cpu().clone()
-    on = out.numpy()
-    keep = slice(None) if not plan.skipped.any() else ~plan.skipped   # skipped chunks keep their exact values
-    on[keep, :, f] = (outF[keep] - lo[0]) / half[0] - 1.0
-    on[keep, :, fv] = (outv[keep] - lo[1]) / half[1] - 1.0
-    return out.to(x.device), plan.result(outF, outv, infeasible, viol, iters, like=x) if with_result else None
+    f, fv, Hp = layout.force, layout.feed, projector.H
+    lo_F, h_F, lo_v, h_v = plan.affine(normaliser, layout, A)
+    xs = x.detach().cpu()
+    out = xs.clone()
+    xn, on = xs.numpy(), out.numpy()                       # views (numpy indexing costs less than torch's)
+    rows = []
+    for i, p in enumerate(plan.params):
+        if p is None:                                      # skipped chunks keep their exact values
+            continue
+        F, v, infeasible, viol, n_qp = projector._project([lo_F + (e + 1.0) * h_F for e in xn[i, :Hp, f].tolist()],
+                                                          [lo_v + (e + 1.0) * h_v for e in xn[i, :Hp, fv].tolist()],
+                                                          p, relaxed_only)
+        on[i, :Hp, f] = [(e - lo_F) / h_F - 1.0 for e in F]
+        on[i, :Hp, fv] = [(e - lo_v) / h_v - 1.0 for e in v]
+        rows.append((i, F, v, infeasible, viol, n_qp))
+    out = out.to(x.device)
+    if not with_result:
+        return out, None
+    xn = xn.astype(np.float64)
+    outF, outv = lo_F + (xn[..., f] + 1.0) * h_F, lo_v + (xn[..., fv] + 1.0) * h_v   # (B, T) physical
+    inf_, viol_, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
+    for i, F, v, infeasible, viol, n_qp in rows:
+        outF[i, :Hp], outv[i, :Hp], inf_[i], viol_[i], iters[i] = F, v, infeasible, viol, n_qp
+    return out, plan.result(outF, outv, inf_, viol_, iters, like=x)
