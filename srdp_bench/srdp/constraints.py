@@ -44,12 +44,14 @@ rows, in up to three steps:
 1. the problem without rate rows separates per step into a 2-D projection onto box ∩ strip,
    solved exactly in closed form (:func:`project_box_strip`); if that point meets the exact rate
    limits it is the answer (it is optimal for a relaxation and feasible for the full problem);
-2. otherwise a short convex-concave sequence of QPs (OSQP): |X_t - X_{t-1}| <= r dt is
+2. otherwise a short convex-concave sequence of QPs: |X_t - X_{t-1}| <= r dt is
    x_t <= phi(x_{t-1}) and x_{t-1} <= phi(x_t) with phi(x) = log(e^x + r dt) convex, and each QP
    replaces phi by its tangent at the last iterate. The tangent lies below phi, so every QP
    solution meets the *exact* rate limits and the objective never increases; the sequence stops
-   when it no longer improves (typically 3 QPs). The first step's limits against (F_0, v_0) are
-   exact constant bounds;
+   when re-linearising can gain less than ``sqp_tol`` of the objective (typically 1-2 QPs). Each
+   QP is first tried as an active-set step from a guess of its active rows (a verified KKT
+   point: :meth:`_QP.solve_on_active_set`), then by OSQP. The first step's limits against
+   (F_0, v_0) are exact constant bounds;
 3. if Omega (or its inner approximation) is empty, the same sequence with L1 slacks on the
    roughness and rate rows (weight ``slack_weight``; the bounds stay hard): the result is inside the
    bands with the least weighted violation, nearest to the input among those, and is flagged
@@ -635,14 +637,16 @@ class _QP:
       strip  (H):  alpha a_t + gamma b_t [+ sR+_t - sR-_t]      in [b - tol, b + tol]
       box    (2H): a_t, b_t                                     in the log bands
       up     (2H): x_t - phi'(x_{t-1}^) x_{t-1} [- s_t]  <= phi(x_{t-1}^) - phi' x_{t-1}^   (x = a, b)
-                   t = 1: x_1 <= log(X_0 + r dt)
+                   t = 1: x_1 <= log(X_0 + r dt)   (soft only; the hard problem folds the link
+                   into step 1's box row, so that no two parallel rows bound one variable)
       down   (2H): x_{t-1} - phi'(x_t^) x_t [- s_t]  <= phi(x_t^) - phi' x_t^
-                   t = 1: -x_1 <= -log(X_0 - r dt)  (free when X_0 <= r dt)
+                   t = 1: -x_1 <= -log(X_0 - r dt)  (free when X_0 <= r dt; soft only, as above)
       slack  (6H, soft only): s >= 0
     with phi(x) = log(e^x + r dt). |X_t - X_{t-1}| <= r dt is X_t <= X_{t-1} + r dt and
     X_{t-1} <= X_t + r dt, i.e. x_t <= phi(x_{t-1}) and x_{t-1} <= phi(x_t); phi is convex, so its
     tangent lies below it and the linearised rows are an *inner* approximation: any point that
-    meets them meets the exact rate limits.
+    meets them meets the exact rate limits. Every rate and link row is tightened by ``margin``
+    (``RATE_MARGIN`` x osqp_eps) so that the solver's residual stays inside the exact limits.
     """
 
     def __init__(self, H: int, soft: bool, cfg: "ConstraintConfig"):
@@ -902,15 +906,21 @@ class ChunkProjector:
     Per chunk: (1) the closed-form projection onto the bands and the roughness strip (the problem
     without its rate rows, separable per step: :func:`project_box_strip`); if it meets the exact
     rate limits it is the answer: it is optimal for a relaxation and feasible. (2) Otherwise a
-    convex-concave sequence of QPs (OSQP): the rate rows are linearised from the inside around the
-    last iterate (see :class:`_QP`), so every QP solution satisfies the exact rate limits and the
-    objective never increases; it stops when no log variable moves more than ``sqp_tol`` or after
-    ``max_sqp_iters`` QPs. (3) If a QP has no solution (Omega, or its inner approximation, is
-    empty) the same sequence runs with L1 slacks on the strip and rate rows (bounds stay hard):
-    the result has the least weighted violation and is the nearest such point; ``infeasible``.
+    convex-concave sequence of QPs: the rate rows are linearised from the inside around the last
+    iterate (see :class:`_QP`), so every QP solution satisfies the exact rate limits and the
+    objective never increases; it stops when re-linearising can gain less than ``sqp_tol`` of the
+    objective (:meth:`_QP.tangent_gain`), or after ``max_sqp_iters`` QPs. Each QP is answered by
+    the active-set step when that verifies, else by OSQP. (3) If a QP has no solution (Omega, or
+    its inner approximation, is empty) the same sequence runs through OSQP with L1 slacks on the
+    strip, rate and link rows (bounds stay hard): the result has the least weighted violation and
+    is the nearest such point; ``infeasible``.
 
-    One instance owns two persistent OSQP problems (hard and slack) whose sparsity patterns are
-    fixed by H; chunks and iterations only update their numbers (``OSQP.update``) and warm-start.
+    Only the first ``cfg.projection_horizon`` steps of a chunk are projected (the executed ones of
+    a receding-horizon policy; all of them by default).
+
+    One instance owns two persistent OSQP problems (hard and slack), set up on construction, whose
+    sparsity patterns are fixed by the projected horizon; chunks and iterations only update their
+    numbers (``OSQP.update``) and warm-start.
     Not thread-safe: give each worker its own projector.
     """
 
