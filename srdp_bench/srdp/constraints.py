@@ -501,7 +501,10 @@ def _tangents(x: list[float], d: float) -> tuple[list[float], list[float], list[
 # after a denoiser pass, when numpy's code is out of the CPU caches, as it is in a policy's loop).
 
 def _floats(x) -> list[float]:
-    return x.tolist() if isinstance(x, np.ndarray) else [float(e) for e in x]
+    """A sequence of floats as a list (an array converted; a list passed through, not copied)."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x if isinstance(x, list) else [float(e) for e in x]
 
 
 def _logs(x: list[float]) -> list[float]:
@@ -536,7 +539,7 @@ def violations(a, b, p: ChunkParams, cfg: ConstraintConfig) -> tuple[float, floa
         in_set = max(in_set, max(abs(al * x + ga * y - c) for x, y in zip(a, b)) - p.tol)
     if not cfg.use_feasibility:
         return in_set, 0.0
-    F, v = [math.exp(x) for x in a], [math.exp(x) for x in b]
+    F, v = _exps(a), _exps(b)
     in_set = max(in_set, (p.F_min - min(F)) / p.F_min, (max(F) - p.F_max) / p.F_min,
                  (p.v_min - min(v)) / p.v_min, (max(v) - p.v_max) / p.v_min)
     return in_set, _rates(F, v, p)
@@ -546,14 +549,12 @@ def rate_violation(a, b, p: ChunkParams, cfg: ConstraintConfig) -> float:
     """The rate-limit part of :func:`violations` alone."""
     if not cfg.use_feasibility:
         return 0.0
-    return _rates([math.exp(x) for x in _floats(a)], [math.exp(x) for x in _floats(b)], p)
+    return _rates(_exps(_floats(a)), _exps(_floats(b)), p)
 
 
-def exact_violation(a, b, p: ChunkParams, cfg: ConstraintConfig, rates_only: bool = False) -> float:
+def exact_violation(a, b, p: ChunkParams, cfg: ConstraintConfig) -> float:
     """Largest violation of the exact constraints at log F = a, log v = b (H,) (see
-    :func:`violations`; ``rates_only``: the rate limits alone)."""
-    if rates_only:
-        return rate_violation(a, b, p, cfg)
+    :func:`violations`; :func:`rate_violation` for the rate limits alone)."""
     return max(violations(a, b, p, cfg))
 
 
@@ -711,6 +712,7 @@ class _QP:
             prev = np.flatnonzero(kd == f"slope_prev_{var}")     # up row t: -phi'(x_{t-1}^) at x_{t-1}
             cur = np.flatnonzero(kd == f"slope_cur_{var}")       # down row t: -phi'(x_t^) at x_t
             self.k_slope[var] = (prev, (self.cols[prev] - base).tolist(), cur, (self.cols[cur] - base).tolist())
+        self.r_rows = {v: (self.r_up[v].tolist(), self.r_dn[v].tolist()) for v in ("a", "b")}   # for tangent_gain
         # every rate row's slope slots and right-hand sides, in the order linearise() writes them
         self.k_rate = np.concatenate([np.concatenate([self.k_slope[v][0], self.k_slope[v][2]]) for v in ("a", "b")])
         self.r_rate = np.concatenate([np.concatenate([self.r_up[v][1:], self.r_dn[v][1:]]) for v in ("a", "b")])
@@ -801,7 +803,7 @@ class _QP:
         H, gain = self.H, 0.0
         yh, yy, du = y_hat.tolist(), y.tolist(), duals.tolist()
         for var, d, off in (("a", p.dF, 0), ("b", p.dv, H)):
-            up, dn = self.r_up[var].tolist(), self.r_dn[var].tolist()
+            up, dn = self.r_rows[var]
             for t in range(1, H):
                 # up row t is linearised at step t - 1, down row t at step t
                 for mu, i in ((du[up[t]], off + t - 1), (du[dn[t]], off + t)):
