@@ -1028,7 +1028,7 @@ class ChunkProjector:
     def _project(self, F0: list[float], v0: list[float], p: "ChunkParams",
                  relaxed_only: bool = False) -> tuple[list[float], list[float], bool, float, int]:
         """:meth:`project_one` on lists of floats (H each), returning lists."""
-        cfg, H = self.cfg, self.H
+        cfg = self.cfg
         a0, b0 = _logs(F0), _logs(v0)
         a_r, b_r, missed = self.relaxed(a0, b0, p)
         in_set = violations(a_r, b_r, p, cfg)[0] if missed else 0.0   # else in bands ∩ strip by construction
