@@ -61,7 +61,7 @@ from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
 from srdp_bench.policies import PolicyLoadError, register_policy
 from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, ConstraintConfig, GuidancePlan,
-                                         ProjectionPlan, guidance_step, project_actions)
+                                         ProjectionPlan, ProjectionResult, guidance_step, project_actions)
 from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, transition_loss,
                                          transition_matrix)
 from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
@@ -202,7 +202,7 @@ class SRDPPolicy(DiffusionPolicy):
         self.stage_obs = ObsHistory(model.stage_history)
         self.filter = StageFilter(model.transition.to(self.device))
         self.last_executed: torch.Tensor | None = None   # (B, 2) last executed (F, v)
-        self.last_projection = None
+        self._last_projection_record = None   # of the last chunk's executed (k = 0) projection
         self.last_stage: torch.Tensor | None = None
         self.chunk_timing: dict[str, float] = {}   # wall s in the guide / project hooks of the last chunk
 
@@ -249,6 +249,13 @@ class SRDPPolicy(DiffusionPolicy):
         inside = (rows["is_process"] & (p[:, 0] >= rows["F_min"]) & (p[:, 0] <= rows["F_max"])
                   & (p[:, 1] >= rows["v_min"]) & (p[:, 1] <= rows["v_max"]))
         return torch.where(inside.unsqueeze(-1), p, torch.full_like(p, float("nan")))
+
+    @property
+    def last_projection(self) -> ProjectionResult | None:
+        """Diagnostics of the last sampled chunk's executed projection (k = 0); None when it had none
+        (no constrained stage, or ``k_c < 0``). Built when read, outside the control loop's timing."""
+        record = self._last_projection_record
+        return None if record is None else record.result()
 
     def current_posterior(self, obs_n: torch.Tensor) -> torch.Tensor:
         """The filtered posterior; without one (``predict_chunk`` called directly) g_phi on the given history."""
@@ -298,16 +305,16 @@ class SRDPPolicy(DiffusionPolicy):
 
             def project(k, x, x0):
                 t0 = time.perf_counter()
-                last = k == 0                     # the executed output: keep its diagnostics
-                out, res = project_actions(x, norm, stage, table, self.projector, prev, layout,
-                                           relaxed_only=not cc.full_projection(k), plan=projection_plan,
-                                           with_result=last)
+                last = k == 0                     # the executed output: keep what its diagnostics need
+                out, record = project_actions(x, norm, stage, table, self.projector, prev, layout,
+                                              relaxed_only=not cc.full_projection(k), plan=projection_plan,
+                                              diagnostics="record" if last else "none")
                 timing["projection_s"] += time.perf_counter() - t0
                 timing["projection_calls"] += 1
                 if last:
-                    self.last_projection = res
+                    self._last_projection_record = record
                 return out
-        self.last_projection = None
+        self._last_projection_record = None
         self.chunk_timing = timing
         return self.model.sample(obs_n, e, noise=noise, generator=self.generator, guide=guide, project=project,
                                  k_c=cc.k_c)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -116,6 +117,20 @@ def test_guidance_runs_under_no_grad_and_clamps_its_step(table):
     assert float((x2 - x).abs().max()) <= 0.05 + 1e-12
 
 
+def test_guidance_leaves_a_non_finite_entry_where_it_is(table):
+    """A NaN in a sampled chunk gets no step (nor do its neighbours through the rate term get a NaN
+    one), and a prev of the wrong shape is refused with the shape it needs."""
+    norm = Affine()
+    x = _sample(4)
+    x[0, 5, LAY.force] = float("nan")
+    x2, _ = guidance_step(x, norm, torch.full((x.shape[0],), 1), table, ConstraintConfig())
+    assert math.isnan(float(x2[0, 5, LAY.force]))
+    x2[0, 5, LAY.force] = 0.0
+    assert torch.isfinite(x2).all() and not torch.equal(x2[0, :, LAY.feed], x[0, :, LAY.feed])
+    with pytest.raises(ValueError, match=r"prev must be \(B, 2\)"):
+        guidance_step(x, norm, torch.full((x.shape[0],), 1), table, ConstraintConfig(), prev=torch.ones(3))
+
+
 def test_autograd_through_the_normaliser_matches_the_explicit_chain_rule(table):
     cfg = ConstraintConfig(gamma_R=1.0, gamma_P=0.0, max_guidance_step=None)
     norm = Affine()
@@ -206,7 +221,8 @@ def test_closed_form_gradients_equal_autograd_through_the_energies(table, seed, 
     total = cfg.gamma_R * en.E_R.sum() * cfg.use_roughness + cfg.gamma_P * en.E_P.sum() * cfg.use_feasibility
     want_F, want_v = torch.autograd.grad(total, (F, v), allow_unused=True)
     plan = GuidancePlan(idx, table, cfg, *F.shape, prev)
-    got_F, got_v = (torch.as_tensor(g) for g in plan.gradients(F.detach().numpy(), v.detach().numpy()))
+    g = plan.gradients(np.stack([F.detach().numpy(), v.detach().numpy()], 1))
+    got_F, got_v = torch.as_tensor(g[:, 0]), torch.as_tensor(g[:, 1])
     torch.testing.assert_close(got_F, want_F if want_F is not None else torch.zeros_like(got_F))
     torch.testing.assert_close(got_v, want_v if want_v is not None else torch.zeros_like(got_v))
     assert float(got_F[0].abs().max()) == 0.0 and float(got_F[5].abs().max()) == 0.0   # non-process rows

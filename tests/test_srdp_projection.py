@@ -8,6 +8,7 @@ the nearest point under the documented semantics (least L1 violation in log spac
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -296,6 +297,16 @@ def test_project_actions_writes_back_only_force_and_feed(coating_table):
     phys = norm.unnormalize(out)
     torch.testing.assert_close(phys[..., lay.force], res.F)
     torch.testing.assert_close(phys[..., lay.feed], res.v)
+    # a record builds the same diagnostics later, whatever the caller does to x meanwhile
+    out_r, record = project_actions(x, norm, torch.tensor([1, 2]), coating_table, proj, diagnostics="record")
+    assert torch.equal(out_r, out)
+    x.zero_()
+    later = record.result()
+    for name in ("F", "v", "infeasible", "violation", "iterations", "skipped"):
+        assert torch.equal(getattr(later, name), getattr(res, name)), name
+    assert project_actions(x, norm, torch.tensor([1, 2]), coating_table, proj, diagnostics="none")[1] is None
+    with pytest.raises(ValueError, match="'result', 'record' or 'none'"):
+        project_actions(x, norm, torch.tensor([1, 2]), coating_table, proj, diagnostics="all")
 
 
 def test_ablation_switches():
@@ -415,16 +426,16 @@ def test_sequence_stops_within_tolerance_of_a_converged_run():
     assert qps_fast < qps_slow
 
 
-def test_active_set_step_matches_osqp():
-    """solve_on_active_set, from the guess the sequence makes (the rows the linearisation point sits
-    on or violates), returns OSQP's solution of the same QP, or None."""
+def test_daqp_matches_osqp_on_the_same_qps():
+    """DAQP, which answers the hard QPs, returns OSQP's solution and duals (OSQP's sign convention)
+    on the QPs the sequence builds, and calls an empty QP infeasible."""
     cfg = ConstraintConfig()
     proj = ChunkProjector(cfg)
     qp = proj._hard
     p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
                     dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
     rng = np.random.default_rng(2)
-    hits = 0
+    compared = 0
     for _ in range(30):
         F0 = np.clip(10.0 + np.cumsum(rng.normal(0, 2.5, 16)), 1.0, 40.0)     # a random walk: rate rows bind
         v0 = np.clip(0.03 + np.cumsum(rng.normal(0, 0.012, 16)), 0.002, 0.09)
@@ -432,17 +443,22 @@ def test_active_set_step_matches_osqp():
         a_r, b_r, _ = proj.relaxed(y0[:16], y0[16:], p)
         q, vals, l, u = qp.base(p, y0)
         qp.linearise(p, a_r, b_r, vals, u)
-        reference = qp.solve(q, vals, l, u, None)
-        qp.load(vals)
-        upper, lower = qp.guess_active_set(l, u, np.r_[a_r, b_r])
-        out = qp.solve_on_active_set(q, l, u, upper, lower)
-        if out is not None:
-            hits += 1
-            np.testing.assert_allclose(out[0], reference[0], atol=1e-6)
-        nothing = np.zeros(qp.m, dtype=bool)
-        if bool(upper.any()):    # binding rows: no active-set round from an empty guess can settle
-            assert qp.solve_on_active_set(q, l, u, nothing, nothing, rounds=1) is None
-    assert hits >= 15
+        daqp_out = qp._solve_daqp(q, vals, l, u, None, np.r_[a_r, b_r])
+        osqp_out = qp._solve_osqp(q, vals, l, u, None)        # stops at 500 ADMM iterations
+        if daqp_out is None:
+            assert qp.last_status != 1 and osqp_out is None
+            continue
+        z_ref = (osqp_out or qp._solve_qpsolvers(q, vals, l, u, None))[0]
+        np.testing.assert_allclose(daqp_out[0], z_ref, atol=1e-6)
+        if osqp_out is not None:
+            np.testing.assert_allclose(daqp_out[1], osqp_out[1], atol=1e-4)
+            compared += 1
+    assert compared >= 15
+    # the link window around (F_0, v_0) misses the roughness strip: no QP of the hard problem is feasible
+    far = dataclasses.replace(p, F_prev=24.0, v_prev=0.009)
+    q, vals, l, u = qp.base(far, np.zeros(32))
+    qp.linearise(far, np.zeros(16), np.zeros(16), vals, u)
+    assert qp._solve_daqp(q, vals, l, u, None) is None and qp.last_status == -1
 
 
 def test_inner_linearisation_keeps_rate_rows_exact():
@@ -461,8 +477,7 @@ def test_inner_linearisation_keeps_rate_rows_exact():
             return out
         return wrapped
 
-    proj._hard.solve = spy(proj._hard.solve)                            # OSQP
-    proj._hard.solve_on_active_set = spy(proj._hard.solve_on_active_set)  # the active-set step
+    proj._hard.solve = spy(proj._hard.solve)                            # DAQP (OSQP as its fallback)
     rng = np.random.default_rng(5)
     F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
     proj.project_one(F0, v0, p)

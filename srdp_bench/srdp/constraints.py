@@ -49,13 +49,13 @@ rows, in up to three steps:
    replaces phi by its tangent at the last iterate. The tangent lies below phi, so every QP
    solution meets the *exact* rate limits and the objective never increases; the sequence stops
    when re-linearising can gain less than ``sqp_tol`` of the objective (typically 1-2 QPs). Each
-   QP is first tried as an active-set step from a guess of its active rows (a verified KKT
-   point: :meth:`_QP.solve_on_active_set`), then by OSQP. The first step's limits against
+   QP is solved by DAQP, a dense dual active-set solver, warm-started from the previous QP's
+   multipliers (OSQP answers a QP DAQP cannot settle). The first step's limits against
    (F_0, v_0) are exact constant bounds;
 3. if Omega (or its inner approximation) is empty, the same sequence with L1 slacks on the
    roughness and rate rows (weight ``slack_weight``; the bounds stay hard): the result is inside the
    bands with the least weighted violation, nearest to the input among those, and is flagged
-   ``infeasible``.
+   ``infeasible``; OSQP solves these slack QPs.
 
 Every result is checked against the exact constraints in physical units (``violation``).
 """
@@ -65,27 +65,25 @@ from __future__ import annotations
 import math
 import weakref
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal, NamedTuple, Protocol
 
+import daqp
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import qr
-from scipy.linalg.lapack import dposv
 import torch
 
 from srdp_bench.process_model import LOG_FLOOR, StageTable
 
 LOG_FLOOR_LOG = math.log(LOG_FLOOR)
 OSQP_SOLVED = (1, 2)   # OSQP status_val: solved, solved inaccurate
+DAQP_OPTIMAL, DAQP_INFEASIBLE = 1, -1   # DAQP exit flags (any other: OSQP answers that QP)
 SLACK_CURVATURE = 1.0  # quadratic weight on the slacks (next to the L1 weight, see _QP)
-HARD_MAX_ITER = 500   # ADMM iterations before the hard QP is taken as infeasible (the slack QP then runs)
+HARD_MAX_ITER = 500   # ADMM iterations before OSQP takes a hard QP as infeasible (the slack QP then runs)
 OSQP_CHECK_EVERY = 10  # ADMM iterations between termination checks (OSQP's default 25 overshoots: a
                        # warm-started QP here converges in ~10-30)
-ACTIVE_SET_TOL = 1e-9  # row and dual-sign tolerance of _QP.solve_on_active_set (log units)
-ACTIVE_SET_ROUNDS = 4  # active-set corrections _QP.solve_on_active_set tries before OSQP answers
 CLEAN_TOL = 1e-12     # a QP solution further than this outside bands ∩ strip is re-projected onto them
-RATE_MARGIN = 10.0    # the rate rows are tightened by RATE_MARGIN * osqp_eps (log units), so that the
-                      # solver's residual (~eps, when polishing fails) stays inside the exact rate limits
+RATE_MARGIN = 10.0    # the rate rows are tightened by RATE_MARGIN * qp_eps (log units), so that the
+                      # solvers' residual (<= qp_eps) stays inside the exact rate limits
 
 
 class Normaliser(Protocol):
@@ -152,15 +150,18 @@ class ConstraintConfig:
     """Stop the sequence when re-linearising can gain less than this fraction of the objective (the
     first-order estimate of :meth:`_QP.tangent_gain`), when the objective fell by less than this
     fraction in a QP, or when no log variable moved more than this. Every iterate already meets the
-    exact rate limits; 1e-5 is the order of the rate rows' margin (``RATE_MARGIN`` x osqp_eps)."""
+    exact rate limits; 1e-5 is the order of the rate rows' margin (``RATE_MARGIN`` x qp_eps)."""
     feas_tol: float = 1e-4
     """A projected chunk is infeasible when an exact constraint is violated by more than this
     (log Ra for the band, relative to the band edge for bounds, fraction of r dt for rates)."""
-    backend: Literal["osqp", "qpsolvers"] = "osqp"
-    """"osqp": persistent OSQP problems per projector, updated in place and warm-started (fast);
-    "qpsolvers": ``qpsolvers.solve_qp(..., solver="osqp")`` per QP (reference; sets up every time)."""
-    osqp_eps: float = 1e-6
-    """OSQP eps_abs = eps_rel (with solution polishing on)."""
+    backend: Literal["daqp", "qpsolvers"] = "daqp"
+    """"daqp": each QP of the hard problem solved by DAQP (a compiled dense dual active-set solver),
+    warm-started from the previous QP's multipliers, with a persistent OSQP problem per projector
+    for the slack problem and for any QP DAQP cannot settle (fast); "qpsolvers":
+    ``qpsolvers.solve_qp(..., solver="osqp")`` per QP (reference; sets up every time)."""
+    qp_eps: float = 1e-6
+    """Solver tolerance in log units: OSQP's eps_abs = eps_rel (with solution polishing on) and
+    DAQP's primal_tol."""
     rate_projection: Literal["last", "every"] = "last"
     """Where the projection enforces the rate limits: "last" = only at the last projected denoising
     step (k = 0), whose output is what executes; the earlier projected steps (0 < k <= k_c) use the
@@ -199,11 +200,11 @@ class ConstraintConfig:
             raise ValueError(f"slack_weight must be positive, got {self.slack_weight}")
         if self.max_sqp_iters < 1:
             raise ValueError(f"max_sqp_iters must be >= 1, got {self.max_sqp_iters}")
-        for name in ("sqp_tol", "feas_tol", "osqp_eps"):
+        for name in ("sqp_tol", "feas_tol", "qp_eps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.backend not in ("osqp", "qpsolvers"):
-            raise ValueError(f"backend must be 'osqp' or 'qpsolvers', got {self.backend!r}")
+        if self.backend not in ("daqp", "qpsolvers"):
+            raise ValueError(f"backend must be 'daqp' or 'qpsolvers', got {self.backend!r}")
         if self.rate_projection not in ("last", "every"):
             raise ValueError(f"rate_projection must be 'last' or 'every', got {self.rate_projection!r}")
 
@@ -238,13 +239,22 @@ def _tolerance(cfg: ConstraintConfig, rows: dict[str, torch.Tensor]) -> torch.Te
     return cfg.tolerance_scale * rows["log_tolerance"]
 
 
-def _prev_tensor(prev, B: int, like: torch.Tensor) -> torch.Tensor:
+def _prev_array(prev, B: int) -> np.ndarray:
+    """The last executed (F_0, v_0) per chunk as a float64 (B, 2) array (NaN rows: no link), from a
+    tensor, an array-like or None; a clear error for any other shape."""
     if prev is None:
-        return torch.full((B, 2), float("nan"), dtype=like.dtype, device=like.device)
-    p = torch.as_tensor(prev, dtype=like.dtype, device=like.device)
+        return np.full((B, 2), np.nan)
+    p = prev.numpy(force=True) if isinstance(prev, torch.Tensor) else np.asarray(prev)
     if p.shape != (B, 2):
         raise ValueError(f"prev must be (B, 2) = ({B}, 2) of (F_0, v_0), got {tuple(p.shape)}")
-    return p
+    return p.astype(np.float64, copy=False)
+
+
+def _prev_tensor(prev, B: int, like: torch.Tensor) -> torch.Tensor:
+    """:func:`_prev_array` as a tensor of ``like``'s dtype and device."""
+    if isinstance(prev, torch.Tensor) and prev.shape == (B, 2):
+        return prev.to(dtype=like.dtype, device=like.device)
+    return torch.as_tensor(_prev_array(prev, B), dtype=like.dtype, device=like.device)
 
 
 # ----------------------------------------------------------------------------- energies
@@ -320,24 +330,44 @@ class GuidanceInfo:
     max_change: float
 
 
+class AffineColumns(NamedTuple):
+    """An affine normaliser's F and v columns, ``phys = lo + (x + 1) half``, in the forms the
+    hot paths read: ``lo``, ``half`` (2,) arrays; ``floats`` = (lo_F, half_F, lo_v, half_v);
+    ``stacked`` = (half, lo + half), each (1, 2, 1), so that ``phys = x * half + (lo + half)``."""
+
+    lo: np.ndarray
+    half: np.ndarray
+    floats: tuple[float, float, float, float]
+    stacked: tuple[np.ndarray, np.ndarray]
+
+
 _AFFINE: "weakref.WeakKeyDictionary[Normaliser, dict]" = weakref.WeakKeyDictionary()
 
 
-def affine_columns(normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, half), each (2,), of an affine normaliser's F and v columns: ``phys = lo + (x + 1) half``
-    (read off by unnormalising -1 and 0; the diffusion core's min-max normaliser is affine). Cached
-    per normaliser object, which is taken to be immutable."""
+def _affine(normaliser: Normaliser, layout: ActionLayout, A: int) -> AffineColumns:
+    """The :class:`AffineColumns` of ``normaliser`` (read off by unnormalising -1 and 0; the
+    diffusion core's min-max normaliser is affine). Cached per normaliser object, which is taken
+    to be immutable."""
     try:
-        cache = _AFFINE.setdefault(normaliser, {})
-    except TypeError:          # not weak-referenceable: no cache
-        cache = {}
-    key = (layout, A)
-    if key not in cache:
-        cols = [layout.force, layout.feed]
-        lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
-        half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
-        cache[key] = (lo, half)
-    return cache[key]
+        return _AFFINE[normaliser][(layout, A)]
+    except (KeyError, TypeError):      # not cached yet, or the normaliser is not weak-referenceable
+        pass
+    cols = [layout.force, layout.feed]
+    lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
+    half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
+    out = AffineColumns(lo, half, (float(lo[0]), float(half[0]), float(lo[1]), float(half[1])),
+                        (half.reshape(1, 2, 1), (lo + half).reshape(1, 2, 1)))
+    try:
+        _AFFINE.setdefault(normaliser, {})[(layout, A)] = out
+    except TypeError:
+        pass
+    return out
+
+
+def affine_columns(normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, half), each (2,), of an affine normaliser's F and v columns: ``phys = lo + (x + 1) half``."""
+    aff = _affine(normaliser, layout, A)
+    return aff.lo, aff.half
 
 
 class GuidancePlan:
@@ -346,10 +376,11 @@ class GuidancePlan:
 
     Built once per sampled chunk (stage rows, the link to the last executed step, the weights);
     :meth:`gradients` then runs at every guided denoising step. It works in numpy float64 on the
-    (B, H) force and feed columns only: for 16-step chunks the per-op overhead of torch (and of an
-    autograd graph) costs more than the arithmetic. The derivatives equal autograd's through
-    :func:`constraint_energies` (tested). Per term, with ``s_F = F_max - F_min`` (1 outside process
-    stages, whose rows get zero gradient):
+    force and feed columns only, stacked as X = (F, v) of shape (B, 2, H) so that each operation
+    serves both: for 16-step chunks the per-op overhead of torch (and of an autograd graph) costs
+    more than the arithmetic. The derivatives equal autograd's through :func:`constraint_energies`
+    (tested). Per term and column (F shown; v alike), with ``s_F = F_max - F_min`` (1 outside
+    process stages, whose rows get zero gradient):
 
     * E_R: ``2 w_t e_t alpha / F_t`` (and ``gamma / v_t``), ``e_t`` the log-Ra error, 0 below the log floor;
     * E_B: ``2 (relu(F - F_max) - relu(F_min - F)) / s_F^2``;
@@ -357,51 +388,49 @@ class GuidancePlan:
       ``d_t = F_t - F_{t-1}``: F_t is the current value of step t and the previous value of t + 1.
     """
 
+    _COLUMNS = ("log_C_bar", "log_target", "F_min", "v_min", "F_max", "v_max", "dF", "dv")
+
     def __init__(self, stage_idx: torch.Tensor, table: StageTable, cfg: ConstraintConfig, B: int, H: int,
                  prev: torch.Tensor | None = None, rows: dict[str, torch.Tensor] | None = None):
         rows = table.gather(stage_idx) if rows is None else rows
-        col = {k: t.detach().cpu().double().numpy().reshape(B, 1) for k, t in rows.items() if k != "is_process"}
-        self.mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1)
+        # the stage columns in one conversion: (B, 8, 1), in the order of _COLUMNS
+        col = torch.stack([rows[k] for k in self._COLUMNS], 1).detach().cpu().double().numpy().reshape(B, -1, 1)
+        mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1, 1)
         self.alpha, self.gamma = float(table.alpha), float(table.gamma)
         self.rough = bool(cfg.use_roughness and cfg.gamma_R)
         self.feas = bool(cfg.use_feasibility and cfg.gamma_P)
+        # non-process rows get zero gradient: their coefficients are zeroed here
         if self.rough:
             w = np.ones(H) if cfg.weights is None else np.asarray(cfg.weights, dtype=float)
-            self.c_R = 2.0 * cfg.gamma_R * w                            # (H,)
-            self.err0 = col["log_C_bar"] - self.alpha * math.log(table.F_ref) - self.gamma * math.log(table.v_ref) \
-                - col["log_target"]                                      # (B, 1)
+            self.c_R = 2.0 * cfg.gamma_R * w * mask[:, 0]                   # (B, H)
+            self.coef = np.array([self.alpha, self.gamma]).reshape(1, 2, 1)
+            self.err0 = col[:, 0] - self.alpha * math.log(table.F_ref) - self.gamma * math.log(table.v_ref) \
+                - col[:, 1]                                                  # (B, 1)
         if self.feas:
-            p = _prev_tensor(prev, B, torch.zeros(1, dtype=torch.float64)).detach().cpu().double().numpy()
-            self.linked = np.isfinite(p).all(-1, keepdims=True)         # (B, 1)
-            self.prev = np.where(self.linked, p, 0.0)                   # (B, 2)
-            self.first = np.ones((B, H))
-            self.first[:, :1] = self.linked
-            sF = np.where(self.mask, col["F_max"] - col["F_min"], 1.0)
-            sv = np.where(self.mask, col["v_max"] - col["v_min"], 1.0)
-            self.k_F, self.k_v = 2.0 * cfg.gamma_P / sF**2, 2.0 * cfg.gamma_P / sv**2
-            self.F_lo, self.F_hi, self.dF = col["F_min"], col["F_max"], col["dF"]
-            self.v_lo, self.v_hi, self.dv = col["v_min"], col["v_max"], col["dv"]
+            p = _prev_array(prev, B)
+            linked = np.isfinite(p).all(-1).reshape(B, 1, 1)
+            self.prev = np.where(linked, p.reshape(B, 2, 1), 0.0)            # (B, 2, 1); 0 where unlinked
+            self.first = np.ones((B, 1, H))                                   # 0: step 1 has no link
+            self.first[:, :, :1] = linked
+            self.lo, self.hi, self.step = col[:, 2:4], col[:, 4:6], col[:, 6:8]   # (B, 2, 1) each
+            span = np.where(mask, self.hi - self.lo, 1.0)
+            self.k = 2.0 * cfg.gamma_P / span**2 * mask                       # (B, 2, 1)
 
-    def _feasibility(self, x, x_prev0, lo, hi, step, k):
-        bound = np.maximum(x - hi, 0.0) - np.maximum(lo - x, 0.0)
-        prev_seq = np.concatenate([np.where(self.linked, x_prev0, x[:, :1]), x[:, :-1]], axis=1)
-        d = x - prev_seq
-        r = self.first * np.maximum(np.abs(d) - step, 0.0) * np.sign(d)
-        r[:, :-1] -= r[:, 1:]
-        return k * (bound + r)
-
-    def gradients(self, F: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(dG/dF, dG/dv), each (B, H), at physical F, v (B, H) (numpy float64)."""
-        gF, gv = np.zeros_like(F), np.zeros_like(v)
+    def gradients(self, X: np.ndarray) -> np.ndarray:
+        """dG/dX (B, 2, H) at physical X = (F, v) (B, 2, H) (numpy float64)."""
         if self.rough:
-            Fc, vc = np.maximum(F, LOG_FLOOR), np.maximum(v, LOG_FLOOR)
-            c = self.c_R * (self.err0 + self.alpha * np.log(Fc) + self.gamma * np.log(vc))
-            gF += np.where(F >= LOG_FLOOR, c * self.alpha / Fc, 0.0)
-            gv += np.where(v >= LOG_FLOOR, c * self.gamma / vc, 0.0)
+            Xc = np.maximum(X, LOG_FLOOR)
+            c = self.c_R * (self.err0 + (self.coef * np.log(Xc)).sum(1))      # (B, H)
+            g = np.where(X >= LOG_FLOOR, c[:, None, :] * self.coef / Xc, 0.0)
+        else:
+            g = np.zeros_like(X)
         if self.feas:
-            gF += self._feasibility(F, self.prev[:, :1], self.F_lo, self.F_hi, self.dF, self.k_F)
-            gv += self._feasibility(v, self.prev[:, 1:], self.v_lo, self.v_hi, self.dv, self.k_v)
-        return np.where(self.mask, gF, 0.0), np.where(self.mask, gv, 0.0)
+            bound = X - np.minimum(np.maximum(X, self.lo), self.hi)            # relu(X - hi) - relu(lo - X)
+            d = X - np.concatenate((self.prev, X[..., :-1]), axis=-1)         # X_t - X_{t-1}
+            r = self.first * (d - np.minimum(np.maximum(d, -self.step), self.step))   # sign(d) relu(|d| - step)
+            r[..., :-1] -= r[..., 1:]
+            g += self.k * (bound + r)
+        return g
 
 
 def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
@@ -416,26 +445,23 @@ def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tens
     (the sampler does not read it) and returns None in its place."""
     B, H, A = x.shape
     plan = plan or GuidancePlan(stage_idx, table, cfg, B, H, prev, rows)
-    f, fv = layout.force, layout.feed
-    lo, half = affine_columns(normaliser, layout, A)        # phys = lo + (x + 1) * half, per column
-    xs = x.detach().cpu()
-    F = lo[0] + (xs[..., f].double().numpy() + 1.0) * half[0]
-    v = lo[1] + (xs[..., fv].double().numpy() + 1.0) * half[1]
-    gF, gv = plan.gradients(F, v)
-    steps = []
-    for g, h in ((gF, half[0]), (gv, half[1])):
-        d = -scale * h * g
-        if cfg.max_guidance_step is not None:
-            d = np.clip(d, -cfg.max_guidance_step, cfg.max_guidance_step)
-        steps.append(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0))
-    out = x.clone()
-    out[..., f] += torch.from_numpy(steps[0]).to(x)
-    out[..., fv] += torch.from_numpy(steps[1]).to(x)
+    cols = [layout.force, layout.feed]
+    half, offset = _affine(normaliser, layout, A).stacked      # phys = x * half + offset, (1, 2, 1) each
+    xn = x.numpy(force=True)
+    X = xn[..., cols].transpose(0, 2, 1) * half + offset     # (B, 2, H) physical, float64
+    d = (-scale) * half * plan.gradients(X)
+    m = cfg.max_guidance_step
+    if m is not None:
+        d = np.minimum(np.maximum(d, -m), m)
+    d[~np.isfinite(d)] = 0.0                                 # a NaN (or, unclamped, an inf) does not move
+    on = xn.copy()
+    on[..., cols] += d.transpose(0, 2, 1).astype(on.dtype)      # the step in the chunk's dtype, then added
+    out = torch.from_numpy(on).to(x.device)
     if not with_info:
         return out, None
     phys = normaliser.unnormalize(x)
-    en = constraint_energies(phys[..., f], phys[..., fv], stage_idx, table, cfg, prev)
-    return out, GuidanceInfo(_detach(en), max(float(np.abs(d).max()) for d in steps) if x.numel() else 0.0)
+    en = constraint_energies(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, cfg, prev)
+    return out, GuidanceInfo(_detach(en), float(np.abs(d).max()) if x.numel() else 0.0)
 
 
 def _detach(en: Energies) -> Energies:
@@ -631,8 +657,10 @@ def _box_strip(a0: list[float], b0: list[float], alpha: float, gamma: float, c_l
 
 
 class _QP:
-    """One OSQP problem with a fixed sparsity pattern over y = [a (H) = log F, b (H) = log v]
-    (plus slacks when ``soft``), whose numbers are updated per chunk and iteration.
+    """One QP with a fixed sparsity pattern over y = [a (H) = log F, b (H) = log v] (plus slacks
+    when ``soft``), whose numbers are updated per chunk and iteration; minimise |y - y0|^2 (P = 2I,
+    q = -2 y0, plus the slacks' weights). The hard problem is solved by DAQP on the dense matrix,
+    the slack problem by a persistent OSQP problem (see :meth:`solve`).
 
     Rows (l <= A z <= u):
       strip  (H):  alpha a_t + gamma b_t [+ sR+_t - sR-_t]      in [b - tol, b + tol]
@@ -647,12 +675,12 @@ class _QP:
     X_{t-1} <= X_t + r dt, i.e. x_t <= phi(x_{t-1}) and x_{t-1} <= phi(x_t); phi is convex, so its
     tangent lies below it and the linearised rows are an *inner* approximation: any point that
     meets them meets the exact rate limits. Every rate and link row is tightened by ``margin``
-    (``RATE_MARGIN`` x osqp_eps) so that the solver's residual stays inside the exact limits.
+    (``RATE_MARGIN`` x qp_eps) so that the solver's residual stays inside the exact limits.
     """
 
     def __init__(self, H: int, soft: bool, cfg: "ConstraintConfig"):
         self.H, self.soft, self.cfg = H, soft, cfg
-        self.margin = RATE_MARGIN * cfg.osqp_eps
+        self.margin = RATE_MARGIN * cfg.qp_eps
         ia, ib = np.arange(H), H + np.arange(H)
         nS = 6 * H if soft else 0
         self.n = 2 * H + nS
@@ -724,12 +752,13 @@ class _QP:
         self.q = np.zeros(self.n)
         if soft:
             self.q[2 * H:] = cfg.slack_weight
-        self.solver = self._setup_osqp() if cfg.backend == "osqp" else None
+        self.solver = self._setup_osqp() if cfg.backend == "daqp" else None
         self._stage_rows: dict[tuple, tuple] = {}   # per stage: (A data, l, u) before the rate rows
-        self.active_set_hits = 0  # QPs answered by solve_on_active_set (diagnostics)
         self.synced = False      # OSQP holds this chunk's q and l (set by base() for a new chunk)
-        self.dense = np.zeros((self.m, self.n))   # A as a dense array, for solve_on_active_set
-        self.iterations = 0      # ADMM iterations over the problem's life (diagnostics)
+        if not soft:                              # DAQP's dense copies of A and P (hard problem)
+            self.dense, self.P_dense = np.zeros((self.m, self.n)), 2.0 * np.eye(self.n)
+        self.daqp_solves = 0     # QPs DAQP answered (diagnostics)
+        self.iterations = 0      # OSQP's ADMM iterations over the problem's life (diagnostics)
 
     def _setup_osqp(self):
         """The persistent OSQP problem (set up once, a few ms; chunks then only update its numbers)."""
@@ -741,7 +770,7 @@ class _QP:
         # a feasible warm-started QP takes tens of ADMM iterations; proving a hard QP infeasible
         # can take thousands, so the hard problem gives up early and the slack problem answers
         solver.setup(self.P, self.q, A, np.full(self.m, -np.inf), np.full(self.m, np.inf),
-                     verbose=False, polishing=True, eps_abs=cfg.osqp_eps, eps_rel=cfg.osqp_eps,
+                     verbose=False, polishing=True, eps_abs=cfg.qp_eps, eps_rel=cfg.qp_eps,
                      max_iter=20000 if self.soft else HARD_MAX_ITER, warm_starting=True,
                      polish_refine_iter=5, check_termination=OSQP_CHECK_EVERY)
         return solver
@@ -812,71 +841,36 @@ class _QP:
                         gain += mu * (math.log(e + d) - math.log(eh + d) - eh / (eh + d) * (yy[i] - yh[i]))
         return gain
 
-    def solve_on_active_set(self, q, l, u, upper: np.ndarray, lower: np.ndarray,
-                            rounds: int = ACTIVE_SET_ROUNDS):
-        """The QP's solution found from a guess of its active set, or None.
-
-        ``upper`` / ``lower`` (m,) bool: the rows guessed to hold at u / at l. Each round solves
-        the equality-constrained QP on them directly (P = 2I: z = y0 - A_S' mu with (A_S A_S') mu =
-        A_S y0 - r_S, y0 = -q/2) and stops when z meets every row and the duals 2 mu have the right
-        signs: these are the KKT conditions of this convex QP, so z is then its solution. Otherwise
-        the rows z violates join the set and the rows with a wrong-signed dual leave it (a
-        primal-dual active-set step; dependent rows, as at a corner of the bands and the strip,
-        leave it as well, found by a pivoted QR), for up to ``rounds`` rounds; None if that does
-        not settle (the caller then runs OSQP). With a good guess (the previous QP's active set, or the rows
-        the linearisation point sits on or violates) this is OSQP's polishing step without the
-        ADMM iterations and the matrix factorisation. Hard problem only (no slacks); ``dense`` must
-        hold the QP's matrix (:meth:`load`)."""
-        if self.soft:
-            return None
-        tol, A = ACTIVE_SET_TOL, self.dense
-        y0 = -0.5 * q
-        for _ in range(rounds):
-            act = np.flatnonzero(upper | lower)       # rows with a finite bound only (guess, duals)
-            r = np.where(upper[act], u[act], l[act])
-            if act.size:
-                A_S = A[act]
-                _, mu, info = dposv(A_S @ A_S.T, A_S @ y0 - r)    # Cholesky: the Gram matrix is SPD
-                if info != 0:          # unless the rows are dependent (a corner): keep an independent subset
-                    _, R, piv = qr(A_S.T, mode="economic", pivoting=True)
-                    rank = int((np.abs(np.diag(R)) > 1e-9 * abs(R[0, 0])).sum())
-                    dependent = act[piv[rank:]]
-                    upper, lower = upper.copy(), lower.copy()
-                    upper[dependent] = lower[dependent] = False    # still checked as rows below
-                    continue
-                z = y0 - mu @ A_S
-            else:
-                mu, z = r, y0
-            Az = A @ z
-            if act.size and np.abs(Az[act] - r).max() > tol:    # an ill-conditioned solve
-                return None
-            signed = np.where(upper[act], mu, -mu)
-            if max(float((Az - u).max()), float((l - Az).max())) <= tol and (not act.size or signed.min() >= -tol):
-                duals = np.zeros(self.m)
-                duals[act] = 2.0 * mu
-                return z, duals
-            drop = act[signed < -tol]
-            upper, lower = upper | (Az > u + tol), lower | (Az < l - tol)
-            upper[drop] = lower[drop] = False
-        return None
-
-    def load(self, vals: np.ndarray) -> None:
-        """Copy the matrix data (CSC order) into ``dense``, which the active-set step reads."""
-        self.dense[self.rows, self.cols] = vals
-
-    def guess_active_set(self, l, u, y_hat) -> tuple[np.ndarray, np.ndarray]:
-        """(upper, lower): the rows the point y_hat sits on or violates (its linearisation point);
-        ``dense`` must hold the matrix (:meth:`load`)."""
-        Ay = self.dense @ y_hat
-        return Ay >= u - ACTIVE_SET_TOL, Ay <= l + ACTIVE_SET_TOL
-
-    def solve(self, q, vals, l, u, warm):
-        """(z, duals) or None. ``warm``: a previous (z, duals) of this chunk to start from; then only
-        the rate rows (``u`` and the matrix) changed since OSQP last saw this chunk (``synced``),
-        and only they are sent."""
-        cfg = self.cfg
-        if cfg.backend == "qpsolvers":
+    def solve(self, q, vals, l, u, warm, y_hat=None):
+        """(z, duals) of the QP, or None when it has no solution. ``warm``: a previous (z, duals) of
+        this chunk to start from; ``y_hat``: the linearisation point, which seeds the first QP's
+        active set. The hard problem goes to DAQP (dense dual active-set: exact on its active rows,
+        with OSQP's sign convention for the duals); an infeasible verdict from it is final, any other
+        failure (cycling, iteration limit) falls to OSQP. OSQP, warm-started, answers the slack
+        problem; there only the rate rows (``u`` and the matrix) change between the QPs of a chunk
+        once OSQP has seen it (``synced``), and only they are sent."""
+        if self.cfg.backend == "qpsolvers":
             return self._solve_qpsolvers(q, vals, l, u, warm)
+        if not self.soft:
+            out = self._solve_daqp(q, vals, l, u, warm, y_hat)
+            if out is not None or self.last_status == DAQP_INFEASIBLE:
+                return out
+        return self._solve_osqp(q, vals, l, u, warm)
+
+    def _solve_daqp(self, q, vals, l, u, warm, y_hat=None):
+        """DAQP's (z, duals), or None (its exit flag in ``last_status``). Hard problem only."""
+        self.dense[self.rows, self.cols] = vals
+        start = dict(dual_start=warm[1]) if warm is not None else (
+            dict(primal_start=y_hat) if y_hat is not None else {})
+        x, _, flag, info = daqp.solve(self.P_dense, q, self.dense, u, l, primal_tol=self.cfg.qp_eps, **start)
+        self.last_status = flag
+        if flag != DAQP_OPTIMAL:
+            return None
+        self.daqp_solves += 1
+        return x, info["lam"]
+
+    def _solve_osqp(self, q, vals, l, u, warm):
+        """The persistent OSQP problem's (z, duals), or None (its status in ``last_status``)."""
         if warm is None or not self.synced:
             self.solver.update(q=q, l=l, u=u, Ax=vals)
         else:
@@ -896,7 +890,7 @@ class _QP:
         hi, lo = np.flatnonzero(np.isfinite(u)), np.flatnonzero(np.isfinite(l))
         G = sp.vstack([A[hi], -A[lo]], format="csc")
         h = np.concatenate([u[hi], -l[lo]])
-        eps = self.cfg.osqp_eps
+        eps = self.cfg.qp_eps
         x = qpsolvers.solve_qp(self.P, q, G, h, solver="osqp", initvals=None if warm is None else warm[0],
                                eps_abs=eps, eps_rel=eps, polishing=True, max_iter=20000, raise_error=False)
         return None if x is None else (x, None)
@@ -912,7 +906,7 @@ class ChunkProjector:
     iterate (see :class:`_QP`), so every QP solution satisfies the exact rate limits and the
     objective never increases; it stops when re-linearising can gain less than ``sqp_tol`` of the
     objective (:meth:`_QP.tangent_gain`), or after ``max_sqp_iters`` QPs. Each QP is answered by
-    the active-set step when that verifies, else by OSQP. (3) If a QP has no solution (Omega, or
+    DAQP, else (rarely, if ever) by OSQP. (3) If a QP has no solution (Omega, or
     its inner approximation, is empty) the same sequence runs through OSQP with L1 slacks on the
     strip, rate and link rows (bounds stay hard): the result has the least weighted violation and
     is the nearest such point; ``infeasible``.
@@ -920,9 +914,9 @@ class ChunkProjector:
     Only the first ``cfg.projection_horizon`` steps of a chunk are projected (the executed ones of
     a receding-horizon policy; all of them by default).
 
-    One instance owns two persistent OSQP problems (hard and slack), set up on construction, whose
-    sparsity patterns are fixed by the projected horizon; chunks and iterations only update their
-    numbers (``OSQP.update``) and warm-start.
+    One instance owns two persistent OSQP problems (hard, as DAQP's fallback, and slack), set up
+    on construction, whose sparsity patterns are fixed by the projected horizon; chunks and
+    iterations only update their numbers (``OSQP.update``) and warm-start.
     Not thread-safe: give each worker its own projector.
     """
 
@@ -988,17 +982,7 @@ class ChunkProjector:
         q, vals, l, u = qp.base(p, y0)
         for it in range(1, cfg.max_sqp_iters + 1):
             qp.linearise(p, y_hat[:H], y_hat[H:], vals, u)
-            out = None
-            if not qp.soft and cfg.backend == "osqp":
-                qp.load(vals)
-                if warm is None:
-                    upper, lower = qp.guess_active_set(l, u, y_hat)
-                else:
-                    upper, lower = warm[1] > ACTIVE_SET_TOL, warm[1] < -ACTIVE_SET_TOL
-                out = qp.solve_on_active_set(q, l, u, upper, lower)
-                qp.active_set_hits += out is not None
-            if out is None:
-                out = qp.solve(q, vals, l, u, warm)
+            out = qp.solve(q, vals, l, u, warm, y_hat)
             if out is None:
                 return y_best, it
             z, duals = out
@@ -1111,26 +1095,22 @@ class ProjectionPlan:
     def __init__(self, projector: ChunkProjector, stage_idx: torch.Tensor, table: StageTable,
                  prev: torch.Tensor | None = None):
         consts = projector._stage_constants(table)
-        sidx = [int(e) for e in (stage_idx.reshape(-1).tolist() if isinstance(stage_idx, torch.Tensor)
-                                 else np.ravel(stage_idx).tolist())]
+        sidx = stage_idx.tolist() if isinstance(stage_idx, torch.Tensor) else np.ravel(stage_idx).tolist()
+        if not isinstance(sidx, list) or (sidx and isinstance(sidx[0], list)):    # a scalar, or not (B,)
+            sidx = np.ravel(sidx).tolist()
+        sidx = [int(e) for e in sidx]
         B = len(sidx)
-        if prev is None:
-            links = [(math.nan, math.nan)] * B
-        else:
-            links = prev.tolist() if isinstance(prev, torch.Tensor) else np.asarray(prev, dtype=float).tolist()
-            if len(links) != B or any(len(row) != 2 for row in links):
-                raise ValueError(f"prev must be (B, 2) = ({B}, 2) of (F_0, v_0), got {tuple(np.shape(links))}")
+        links = [(math.nan, math.nan)] * B if prev is None else _prev_array(prev, B).tolist()
         self.params = [None if consts[s] is None else ChunkParams(*consts[s], *link) for s, link in zip(sidx, links)]
-        self.skipped = np.array([p is None for p in self.params], dtype=bool)
-        self._affine_of, self._affine = None, None
+
+    @property
+    def skipped(self) -> np.ndarray:
+        """(B,) bool: the chunks of a non-process stage (not projected)."""
+        return np.array([p is None for p in self.params], dtype=bool)
 
     def affine(self, normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[float, float, float, float]:
-        """(lo_F, half_F, lo_v, half_v) of :func:`affine_columns` as floats (kept for the chunk)."""
-        if self._affine_of != (id(normaliser), layout, A):
-            lo, half = affine_columns(normaliser, layout, A)
-            self._affine_of, self._affine = (id(normaliser), layout, A), (float(lo[0]), float(half[0]),
-                                                                           float(lo[1]), float(half[1]))
-        return self._affine
+        """(lo_F, half_F, lo_v, half_v) of :func:`affine_columns` as floats."""
+        return _affine(normaliser, layout, A).floats
 
     def result(self, F, v, infeasible, viol, iters, like: torch.Tensor) -> ProjectionResult:
         """The numpy outputs of :meth:`ChunkProjector.project_arrays` as a :class:`ProjectionResult`."""
@@ -1156,23 +1136,55 @@ def project_chunk(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, tab
     return proj(F, v, stage_idx, table, prev)
 
 
+@dataclass
+class ProjectionRecord:
+    """What one :func:`project_actions` call projected, kept so that its :class:`ProjectionResult`
+    can be built when it is read rather than inside a policy's control loop. ``x`` (B, T, A): a
+    copy of the normalised output chunk; ``like``: the input chunk (its dtype and device only);
+    ``rows``: per projected chunk (index, F, v, infeasible, violation, QPs), F and v lists over the
+    first ``H`` steps, exact (not rounded through the chunk's dtype)."""
+
+    x: np.ndarray
+    like: torch.Tensor
+    rows: list[tuple]
+    plan: "ProjectionPlan"
+    affine: tuple[float, float, float, float]
+    layout: ActionLayout
+    H: int
+
+    def result(self) -> ProjectionResult:
+        """The diagnostics of :class:`ProjectionResult`: the projected F, v of every chunk (B, T)
+        (skipped chunks and the unprojected tail as given), then per chunk (B,)."""
+        lo_F, h_F, lo_v, h_v = self.affine
+        xn = self.x.astype(np.float64)
+        B, H, f, fv = xn.shape[0], self.H, self.layout.force, self.layout.feed
+        outF, outv = lo_F + (xn[..., f] + 1.0) * h_F, lo_v + (xn[..., fv] + 1.0) * h_v   # (B, T) physical
+        inf_, viol_, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
+        for i, F, v, infeasible, viol, n_qp in self.rows:
+            outF[i, :H], outv[i, :H], inf_[i], viol_[i], iters[i] = F, v, infeasible, viol, n_qp
+        return self.plan.result(outF, outv, inf_, viol_, iters, like=self.like)
+
+
 def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
                     projector: ChunkProjector, prev: torch.Tensor | None = None,
                     layout: ActionLayout = ActionLayout(), relaxed_only: bool = False,
                     plan: ProjectionPlan | None = None,
-                    with_result: bool = True) -> tuple[torch.Tensor, ProjectionResult | None]:
+                    diagnostics: Literal["result", "record", "none"] = "result",
+                    ) -> tuple[torch.Tensor, ProjectionResult | ProjectionRecord | None]:
     """Project the F, v columns of a normalised chunk x (B, H, A) and write them back normalised
     (other columns and skipped chunks untouched; x is not modified in place; ``relaxed_only``:
     bands ∩ strip only). The normaliser must be affine per column (:func:`affine_columns`). Pass
-    ``plan`` to reuse one across the projected steps of a chunk; ``with_result=False`` returns None
-    for the diagnostics."""
+    ``plan`` to reuse one across the projected steps of a chunk. ``diagnostics``: "result" returns
+    the :class:`ProjectionResult`, "record" a :class:`ProjectionRecord` that builds it when asked
+    (a policy's loop then pays only for the projection), "none" returns None."""
+    if diagnostics not in ("result", "record", "none"):
+        raise ValueError(f"diagnostics must be 'result', 'record' or 'none', got {diagnostics!r}")
     B, T, A = x.shape
     plan = plan or ProjectionPlan(projector, stage_idx, table, prev)
     f, fv, Hp = layout.force, layout.feed, projector.H
     lo_F, h_F, lo_v, h_v = plan.affine(normaliser, layout, A)
-    xs = x.detach().cpu()
-    out = xs.clone()
-    xn, on = xs.numpy(), out.numpy()                       # views (numpy indexing costs less than torch's)
+    xn = x.numpy(force=True)                               # (B, T, A); numpy indexing costs less than torch's
+    on = xn.copy()
     rows = []
     for i, p in enumerate(plan.params):
         if p is None:                                      # skipped chunks keep their exact values
@@ -1180,15 +1192,13 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
         F, v, infeasible, viol, n_qp = projector._project([lo_F + (e + 1.0) * h_F for e in xn[i, :Hp, f].tolist()],
                                                           [lo_v + (e + 1.0) * h_v for e in xn[i, :Hp, fv].tolist()],
                                                           p, relaxed_only)
-        on[i, :Hp, f] = [(e - lo_F) / h_F - 1.0 for e in F]
-        on[i, :Hp, fv] = [(e - lo_v) / h_v - 1.0 for e in v]
+        chunk = on[i]
+        for t in range(Hp):                                # scalar writes: cheaper than two list-to-array ones
+            chunk[t, f] = (F[t] - lo_F) / h_F - 1.0
+            chunk[t, fv] = (v[t] - lo_v) / h_v - 1.0
         rows.append((i, F, v, infeasible, viol, n_qp))
-    out = out.to(x.device)
-    if not with_result:
+    out = torch.from_numpy(on).to(x.device)
+    if diagnostics == "none":
         return out, None
-    xn = xn.astype(np.float64)
-    outF, outv = lo_F + (xn[..., f] + 1.0) * h_F, lo_v + (xn[..., fv] + 1.0) * h_v   # (B, T) physical
-    inf_, viol_, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
-    for i, F, v, infeasible, viol, n_qp in rows:
-        outF[i, :Hp], outv[i, :Hp], inf_[i], viol_[i], iters[i] = F, v, infeasible, viol, n_qp
-    return out, plan.result(outF, outv, inf_, viol_, iters, like=x)
+    record = ProjectionRecord(on.copy(), x, rows, plan, (lo_F, h_F, lo_v, h_v), layout, Hp)   # a copy: the caller may change out
+    return out, record if diagnostics == "record" else record.result()
