@@ -1179,7 +1179,7 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
     (a policy's loop then pays only for the projection), "none" returns None."""
     if diagnostics not in ("result", "record", "none"):
         raise ValueError(f"diagnostics must be 'result', 'record' or 'none', got {diagnostics!r}")
-    B, T, A = x.shape
+    _, _, A = x.shape
     plan = plan or ProjectionPlan(projector, stage_idx, table, prev)
     f, fv, Hp = layout.force, layout.feed, projector.H
     lo_F, h_F, lo_v, h_v = plan.affine(normaliser, layout, A)
