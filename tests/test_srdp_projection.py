@@ -234,18 +234,21 @@ def test_box_strip_without_box_is_the_strip_projection():
 
 
 def test_backends_agree():
+    """DAQP (default), the persistent OSQP problems alone, and qpsolvers/OSQP give the same projection."""
     rng = np.random.default_rng(3)
-    cfg_o, cfg_q = ConstraintConfig(), ConstraintConfig(backend="qpsolvers")
-    po, pq = ChunkProjector(cfg_o), ChunkProjector(cfg_q)
+    projectors = {b: ChunkProjector(ConstraintConfig(backend=b)) for b in ("daqp", "osqp", "qpsolvers")}
     p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
                     dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
     for _ in range(3):
         F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
-        Fo, vo, io, _, no = po.project_one(F0, v0, p)
-        Fq, vq, iq, _, nq = pq.project_one(F0, v0, p)
-        assert no > 0 and nq > 0 and not io and not iq        # the rate rows bind: the QP path ran
-        np.testing.assert_allclose(np.log(Fo), np.log(Fq), atol=1e-3)
-        np.testing.assert_allclose(np.log(vo), np.log(vq), atol=1e-3)
+        out = {b: proj.project_one(F0, v0, p) for b, proj in projectors.items()}
+        Fd, vd = out["daqp"][:2]
+        for b, (F, v, infeasible, _, n_qp) in out.items():
+            assert n_qp > 0 and not infeasible, b                # the rate rows bind: the QP path ran
+            np.testing.assert_allclose(np.log(F), np.log(Fd), atol=1e-3, err_msg=b)
+            np.testing.assert_allclose(np.log(v), np.log(vd), atol=1e-3, err_msg=b)
+    assert projectors["daqp"]._hard.daqp_solves > 0 and projectors["osqp"]._hard.daqp_solves == 0
+    assert projectors["osqp"]._hard.iterations > 0
 
 
 @pytest.fixture(scope="module")
@@ -459,6 +462,25 @@ def test_daqp_matches_osqp_on_the_same_qps():
     q, vals, l, u = qp.base(far, np.zeros(32))
     qp.linearise(far, np.zeros(16), np.zeros(16), vals, u)
     assert qp._solve_daqp(q, vals, l, u, None) is None and qp.last_status == -1
+
+
+def test_osqp_answers_a_qp_daqp_cannot_settle(monkeypatch):
+    """When DAQP reports anything but optimal or infeasible (cycling, its iteration limit), the
+    persistent OSQP problem answers that QP and the projection is unchanged."""
+    from srdp_bench.srdp import constraints
+
+    p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
+                    dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
+    rng = np.random.default_rng(7)
+    F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
+    F_ref, v_ref, *_ = ChunkProjector(ConstraintConfig()).project_one(F0, v0, p)
+    real = constraints.daqp.solve
+    monkeypatch.setattr(constraints.daqp, "solve", lambda *a, **k: (*real(*a, **k)[:2], -2, {}))   # "cycling"
+    proj = ChunkProjector(ConstraintConfig())
+    F, v, infeasible, _, n_qp = proj.project_one(F0, v0, p)
+    assert n_qp > 0 and not infeasible and proj._hard.daqp_solves == 0 and proj._hard.iterations > 0
+    np.testing.assert_allclose(np.log(F), np.log(F_ref), atol=1e-3)
+    np.testing.assert_allclose(np.log(v), np.log(v_ref), atol=1e-3)
 
 
 def test_inner_linearisation_keeps_rate_rows_exact():

@@ -154,10 +154,11 @@ class ConstraintConfig:
     feas_tol: float = 1e-4
     """A projected chunk is infeasible when an exact constraint is violated by more than this
     (log Ra for the band, relative to the band edge for bounds, fraction of r dt for rates)."""
-    backend: Literal["daqp", "qpsolvers"] = "daqp"
+    backend: Literal["daqp", "osqp", "qpsolvers"] = "daqp"
     """"daqp": each QP of the hard problem solved by DAQP (a compiled dense dual active-set solver),
     warm-started from the previous QP's multipliers, with a persistent OSQP problem per projector
-    for the slack problem and for any QP DAQP cannot settle (fast); "qpsolvers":
+    for the slack problem and for any QP DAQP cannot settle (fast); "osqp": the persistent OSQP
+    problems for every QP (ADMM, warm-started; slower in the tail); "qpsolvers":
     ``qpsolvers.solve_qp(..., solver="osqp")`` per QP (reference; sets up every time)."""
     qp_eps: float = 1e-6
     """Solver tolerance in log units: OSQP's eps_abs = eps_rel (with solution polishing on) and
@@ -203,8 +204,8 @@ class ConstraintConfig:
         for name in ("sqp_tol", "feas_tol", "qp_eps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.backend not in ("daqp", "qpsolvers"):
-            raise ValueError(f"backend must be 'daqp' or 'qpsolvers', got {self.backend!r}")
+        if self.backend not in ("daqp", "osqp", "qpsolvers"):
+            raise ValueError(f"backend must be 'daqp', 'osqp' or 'qpsolvers', got {self.backend!r}")
         if self.rate_projection not in ("last", "every"):
             raise ValueError(f"rate_projection must be 'last' or 'every', got {self.rate_projection!r}")
 
@@ -752,7 +753,7 @@ class _QP:
         self.q = np.zeros(self.n)
         if soft:
             self.q[2 * H:] = cfg.slack_weight
-        self.solver = self._setup_osqp() if cfg.backend == "daqp" else None
+        self.solver = self._setup_osqp() if cfg.backend in ("daqp", "osqp") else None
         self._stage_rows: dict[tuple, tuple] = {}   # per stage: (A data, l, u) before the rate rows
         self.synced = False      # OSQP holds this chunk's q and l (set by base() for a new chunk)
         if not soft:                              # DAQP's dense copies of A and P (hard problem)
@@ -851,7 +852,7 @@ class _QP:
         once OSQP has seen it (``synced``), and only they are sent."""
         if self.cfg.backend == "qpsolvers":
             return self._solve_qpsolvers(q, vals, l, u, warm)
-        if not self.soft:
+        if not self.soft and self.cfg.backend == "daqp":
             out = self._solve_daqp(q, vals, l, u, warm, y_hat)
             if out is not None or self.last_status == DAQP_INFEASIBLE:
                 return out
