@@ -300,7 +300,8 @@ def system_info() -> dict[str, Any]:
         "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "mem_total": proc_field("/proc/meminfo", "MemTotal"),
         "python": sys.version.split()[0],
-        "versions": {p: ver(p) for p in ("srdp-bench", "torch", "mani-skill", "sapien", "gymnasium", "numpy")},
+        "versions": {p: ver(p) for p in ("srdp-bench", "torch", "mani-skill", "sapien", "gymnasium", "numpy", "scipy",
+                                         "osqp", "daqp", "qpsolvers")},
     }
     try:
         import torch

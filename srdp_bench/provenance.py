@@ -26,7 +26,8 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: distribution name -> key in ``versions``
-LIBRARIES = {"torch": "torch", "mani-skill": "mani_skill", "sapien": "sapien", "numpy": "numpy", "gymnasium": "gymnasium"}
+LIBRARIES = {"torch": "torch", "mani-skill": "mani_skill", "sapien": "sapien", "numpy": "numpy", "gymnasium": "gymnasium",
+             "scipy": "scipy", "osqp": "osqp", "daqp": "daqp", "qpsolvers": "qpsolvers"}   # the last four: SRDP's projection
 
 
 def sha256_file(path: Path | str, chunk: int = 1 << 20) -> str:

@@ -143,6 +143,7 @@ def test_add_recomputes_from_rows_and_validates(tmp_path, lb):
     assert prov["checkpoints"] == {"alpha": None} and prov["command"] is None
     assert set(prov["captured_at_add"]) == {"git", "hardware", "versions", "command", "checkpoints"}
     assert prov["versions"]["python"] and prov["hardware"]["cores"] >= 1
+    assert prov["versions"]["daqp"] and prov["versions"]["osqp"]          # the projection's solvers
     assert problems([lb]) == []
 
 
