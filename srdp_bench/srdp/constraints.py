@@ -365,12 +365,6 @@ def _affine(normaliser: Normaliser, layout: ActionLayout, A: int) -> AffineColum
     return out
 
 
-def affine_columns(normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, half), each (2,), of an affine normaliser's F and v columns: ``phys = lo + (x + 1) half``."""
-    aff = _affine(normaliser, layout, A)
-    return aff.lo, aff.half
-
-
 class GuidancePlan:
     """The guidance objective ``G = gamma_R E_R + gamma_P E_P`` of :func:`constraint_energies`
     (disabled terms dropped) with its closed-form gradient, for one batch of chunks.
@@ -759,6 +753,7 @@ class _QP:
         if not soft:                              # DAQP's dense copies of A and P (hard problem)
             self.dense, self.P_dense = np.zeros((self.m, self.n)), 2.0 * np.eye(self.n)
         self.daqp_solves = 0     # QPs DAQP answered (diagnostics)
+        self.last_status = None  # the last solver's exit flag (DAQP) or status_val (OSQP)
         self.iterations = 0      # OSQP's ADMM iterations over the problem's life (diagnostics)
 
     def _setup_osqp(self):
@@ -845,10 +840,10 @@ class _QP:
     def solve(self, q, vals, l, u, warm, y_hat=None):
         """(z, duals) of the QP, or None when it has no solution. ``warm``: a previous (z, duals) of
         this chunk to start from; ``y_hat``: the linearisation point, which seeds the first QP's
-        active set. The hard problem goes to DAQP (dense dual active-set: exact on its active rows,
-        with OSQP's sign convention for the duals); an infeasible verdict from it is final, any other
-        failure (cycling, iteration limit) falls to OSQP. OSQP, warm-started, answers the slack
-        problem; there only the rate rows (``u`` and the matrix) change between the QPs of a chunk
+        active set. With the "daqp" backend the hard problem goes to DAQP (dense dual active-set:
+        exact on its active rows, with OSQP's sign convention for the duals); an infeasible verdict
+        from it is final, any other failure (cycling, iteration limit) falls to OSQP. OSQP,
+        warm-started, answers the slack problem (and, with the "osqp" backend, every QP); there only the rate rows (``u`` and the matrix) change between the QPs of a chunk
         once OSQP has seen it (``synced``), and only they are sent."""
         if self.cfg.backend == "qpsolvers":
             return self._solve_qpsolvers(q, vals, l, u, warm)
@@ -956,8 +951,9 @@ class ChunkProjector:
         return _box_strip(_floats(a0), _floats(b0), p.alpha, p.gamma, c_lo, c_hi, lo, hi)
 
     def _may_be_feasible(self, in_set: float, p: "ChunkParams") -> bool:
-        """Cheap necessary conditions for a non-empty Omega (the hard QP is skipped when one fails,
-        since OSQP needs many iterations to prove infeasibility): the relaxed projection meets the
+        """Cheap necessary conditions for a non-empty Omega (the hard QPs are skipped when one fails;
+        OSQP, as DAQP's fallback or the "osqp" backend, needs many iterations to prove
+        infeasibility): the relaxed projection meets the
         strip (``in_set``, its violation of bands ∩ strip, is 0; otherwise the strip misses the
         bands), and the first step's rate window around the last executed (F_0, v_0), cut by the
         bands, meets the strip."""
@@ -1109,10 +1105,6 @@ class ProjectionPlan:
         """(B,) bool: the chunks of a non-process stage (not projected)."""
         return np.array([p is None for p in self.params], dtype=bool)
 
-    def affine(self, normaliser: Normaliser, layout: ActionLayout, A: int) -> tuple[float, float, float, float]:
-        """(lo_F, half_F, lo_v, half_v) of :func:`affine_columns` as floats."""
-        return _affine(normaliser, layout, A).floats
-
     def result(self, F, v, infeasible, viol, iters, like: torch.Tensor) -> ProjectionResult:
         """The numpy outputs of :meth:`ChunkProjector.project_arrays` as a :class:`ProjectionResult`."""
         def t(a):
@@ -1174,7 +1166,7 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
                     ) -> tuple[torch.Tensor, ProjectionResult | ProjectionRecord | None]:
     """Project the F, v columns of a normalised chunk x (B, H, A) and write them back normalised
     (other columns and skipped chunks untouched; x is not modified in place; ``relaxed_only``:
-    bands ∩ strip only). The normaliser must be affine per column (:func:`affine_columns`). Pass
+    bands ∩ strip only). The normaliser must be affine per column (:class:`AffineColumns`). Pass
     ``plan`` to reuse one across the projected steps of a chunk. ``diagnostics``: "result" returns
     the :class:`ProjectionResult`, "record" a :class:`ProjectionRecord` that builds it when asked
     (a policy's loop then pays only for the projection), "none" returns None."""
@@ -1183,7 +1175,7 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
     _, _, A = x.shape
     plan = plan or ProjectionPlan(projector, stage_idx, table, prev)
     f, fv, Hp = layout.force, layout.feed, projector.H
-    lo_F, h_F, lo_v, h_v = plan.affine(normaliser, layout, A)
+    lo_F, h_F, lo_v, h_v = _affine(normaliser, layout, A).floats
     xn = x.numpy(force=True)                               # (B, T, A); numpy indexing costs less than torch's
     on = xn.copy()
     rows = []
