@@ -117,8 +117,16 @@ def test_minimal_change_against_brute_force_h1(projectors, data):
     if ok.any():
         best = float(d[ok].min())
         assert ours <= best + 1e-7          # no feasible grid point is closer
-        h = max(math.log(p.F_max / p.F_min), math.log(p.v_max / p.v_min)) / (n - 1)
-        assert best <= ours + 4 * h * (math.sqrt(ours) + h) + 1e-9   # and the grid gets close to ours
+        # and ours is no closer than Omega allows: it is itself feasible (exactly, to round-off).
+        # A grid-resolution bound cannot say this: where the strip meets the rate window at a sharp
+        # angle, the nearest grid point inside is many grid steps from the corner optimum.
+        a, b = math.log(float(F[0])), math.log(float(v[0]))
+        assert abs(p.alpha * a + p.gamma * b - p.b) <= p.tol + 1e-9
+        if p.linked:
+            assert abs(float(F[0]) - p.F_prev) <= p.dF * (1 + 1e-9)
+            assert abs(float(v[0]) - p.v_prev) <= p.dv * (1 + 1e-9)
+        assert p.F_min * (1 - 1e-9) <= float(F[0]) <= p.F_max * (1 + 1e-9)
+        assert p.v_min * (1 - 1e-9) <= float(v[0]) <= p.v_max * (1 + 1e-9)
 
 
 @settings(max_examples=15, deadline=None)
