@@ -197,7 +197,8 @@ def test_raising_policy_gives_error_rows_and_the_run_goes_on(proto, tmp_path):
     assert e["where"] == "policy.act" and e["step"] == 2 and "deliberate failure" in e["message"]
     assert any("_eval_fakes.py" in line for line in e["traceback"])
     s = json.loads((d / "summary.json").read_text())
-    assert s["ok"] == 2 and len(s["errors"]) == 2 and s["success"]["auxiliary_stabilisation"]["n"] == 2
+    assert s["ok"] == 2 and len(s["errors"]) == 2 and s["success"]["auxiliary_stabilisation"]["n"] == 4
+    assert s["success"]["auxiliary_stabilisation"]["errors"] == 2
     assert "Error rows" in (d / "tables.md").read_text()
 
 

@@ -120,19 +120,72 @@ def test_failure_shares_and_dominant_failure():
     assert s["failure_events"]["polish_a"]["stage"] == {"PPF": 9}
 
 
-def test_workflow_rates_prompts_and_error_rows_left_out():
+def test_workflow_rates_prompts_and_error_rows_count_as_failures():
     rows = make_rows()
     rows[0]["prompt_reason"] = {"polish_a": "failed_transition"}
-    rows.append(row(0, 8, [True] * 3, [True] * 2, status="error"))
+    rows.append(row(0, 8, [True, False, False], [True, False], status="error"))   # raised during polish_a
     s = summarize(rows)
     assert s["episodes"] == 25 and s["ok"] == 24 and len(s["errors"]) == 1
-    assert s["errors"][0]["type"] == "RuntimeError" and s["success"]["stab"]["n"] == 24
+    assert s["errors"][0]["type"] == "RuntimeError"
+    assert (s["success"]["stab"]["k"], s["success"]["stab"]["n"]) == (23, 25)          # finished before the error
+    assert (s["success"]["polish_a"]["k"], s["success"]["polish_a"]["n"]) == (15, 25)  # not finished: failed
+    assert s["success"]["polish_a"]["groups"][0] == pytest.approx(5 / 9)
+    assert all(r["errors"] == 1 for r in [*s["success"].values(), *s["transition"].values(), s["workflow_success"],
+                                          s["average"]["success"], s["autonomous_success"]])
+    # the unfinished stages are failure events (OTH, flag "error")
+    assert s["failure_events"]["polish_a"]["flags"]["error"] == 1 and s["failure_events"]["clean"]["flags"]["error"] == 1
+    assert s["failure_types"]["counts"]["OTH"] == 2
     assert s["prompted"]["polish_a"] == 1
     wf = [all(r["success"].values()) for r in make_rows()]
-    assert s["workflow_success"]["k"] == sum(wf)
+    assert s["workflow_success"]["k"] == sum(wf) and s["workflow_success"]["n"] == 25
     tr = [all(r["transition"].values()) for r in make_rows()]
     assert s["all_transitions"]["k"] == sum(tr)
     assert s["autonomous_success"]["k"] == sum(a and b for a, b in zip(wf, tr)) - (1 if wf[0] and tr[0] else 0)
+    text = run_tables(s)
+    assert "(1 err)" in text and "counted as failures of every stage they did not finish" in text
+
+
+def test_an_error_row_cannot_raise_a_rate():
+    """Issue 21 (1): one error row plus one success read 1.00 when error rows were left out."""
+    rows = [row(0, 0, [True] * 3, [True] * 2), row(0, 1, [False] * 3, [False] * 2, status="error")]
+    rows[1]["success"], rows[1]["transition"], rows[1]["failures"] = {}, {}, []       # raised at reset
+    s = summarize(rows)
+    assert s["average"]["success"]["mean"] == pytest.approx(0.5)
+    assert s["workflow_success"]["mean"] == pytest.approx(0.5) and s["workflow_success"]["n"] == 2
+    assert s["failure_events"]["stab"]["flags"] == {"error": 1}
+
+
+def _bootstrap(episodes, draws=4000, seed=0):
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    a = np.array(episodes, dtype=float)
+    means = a[rng.integers(0, len(a), (draws, len(a)))].mean(axis=(1, 2))
+    return np.quantile(means, [0.025, 0.975])
+
+
+def test_average_interval_treats_the_episode_as_the_unit():
+    """Issue 21 (8): 0 of 24 episodes with 5 stages each is [0, 13.8%] (the Wilson interval of 0/24),
+    not the [0, 3.1%] of 120 independent stage outcomes."""
+    from srdp_bench.evaluation.metrics import episode_interval
+
+    rows = [row(g, t, [False] * 3, [False] * 2) for g in range(3) for t in range(8)]
+    s = summarize(rows)
+    assert s["average"]["success"]["ci95"] == pytest.approx(wilson(0, 24), abs=1e-6)
+    assert s["average"]["success"]["ci95"][1] == pytest.approx(0.138, abs=1e-3)
+    # fully dependent stages: the episode count's interval; independent stages: the pooled one
+    assert episode_interval([[True] * 3] * 10 + [[False] * 3] * 14) == pytest.approx(wilson(10, 24), abs=1e-9)
+    import random
+    rnd = random.Random(3)
+    indep = [[rnd.random() < 0.4 for _ in range(5)] for _ in range(400)]
+    k = sum(map(sum, indep))
+    assert episode_interval(indep) == pytest.approx(wilson(k, 2000), abs=0.01)
+    # in between, close to a seeded cluster bootstrap over episodes
+    mixed = [[rnd.random() < p for _ in range(5)] for p in [rnd.choice([0.1, 0.5, 0.9]) for _ in range(60)]]
+    lo, hi = episode_interval(mixed)
+    b_lo, b_hi = _bootstrap(mixed)
+    assert lo == pytest.approx(b_lo, abs=0.02) and hi == pytest.approx(b_hi, abs=0.02)
+    assert hi - lo > (lambda w: w[1] - w[0])(wilson(sum(map(sum, mixed)), 300)) * 1.3
 
 
 def test_one_group_has_no_std_and_table_shows_plain_means():

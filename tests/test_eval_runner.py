@@ -93,7 +93,37 @@ def test_raising_policy_gives_error_row_and_the_run_goes_on():
     assert e["where"] == "policy.act" and e["type"] == "RuntimeError" and e["step"] == 2
     assert any("deliberate failure" in line for line in e["traceback"])
     s = summarize(rows)
-    assert s["ok"] == 1 and s["errors"][0]["seed"] == 1 and s["success"][env.stage_names[0]]["n"] == 1
+    first = s["success"][env.stage_names[0]]
+    assert s["ok"] == 1 and s["errors"][0]["seed"] == 1
+    assert (first["k"], first["n"], first["errors"]) == (1, 2, 1)       # the error row counts as a failure
+
+
+def test_sys_exit_in_a_policy_is_an_error_row_and_ctrl_c_stops_the_run():
+    """Issue 21 (7): a plugin's sys.exit ended the eval with no row and no message."""
+    class Exits(ScriptedPolicy):
+        def act(self, obs):
+            if self.k == 1:
+                raise SystemExit(3)
+            return super().act(obs)
+
+    rows = run_episodes(ScriptedEnv(), Exits(), [Episode("fake", 0, 0, 1), Episode("fake", 0, 1, 2)])
+    assert [r["status"] for r in rows] == ["error", "error"]
+    assert rows[0]["error"]["type"] == "SystemExit" and rows[0]["error"]["where"] == "policy.act"
+
+    class Interrupted(ScriptedPolicy):
+        def act(self, obs):
+            if self.k == 1 and self.seed_ == 2:
+                raise KeyboardInterrupt
+            return super().act(obs)
+
+        def reset(self, seed=None):
+            super().reset(seed)
+            self.seed_ = seed
+
+    seen = []
+    with pytest.raises(KeyboardInterrupt):
+        run_episodes(ScriptedEnv(), Interrupted(), [Episode("fake", 0, t, t + 1) for t in range(3)], on_row=seen.append)
+    assert [r["seed"] for r in seen] == [1]          # the rows written before Ctrl-C stay, nothing after it
 
 
 def test_chamfer_widths_are_recorded():

@@ -1,7 +1,10 @@
 """Aggregates computed from result rows only.
 
 ``summarize(rows, *, task=None, policy=None) -> dict`` turns the rows of one task and one policy
-(error rows are counted, listed and left out of every rate) into the ``summary.json`` layout:
+into the ``summary.json`` layout. An error row (the policy or env raised) is an episode like any
+other: every stage and transition it did not finish counts as failed, in every rate, and its
+unfinished stages are failure events (OTH, flag ``error``); every rate carries ``errors``, the
+number of error rows among its episodes.
 
 * ``task, policy, stages`` (the measured workflow), ``success{stage: RATE}``,
   ``transition{stage: RATE}`` (every stage but the first), ``average{success, transition}``,
@@ -12,12 +15,18 @@
   ``failure_events`` (per stage counts of categories and flags), ``prompted`` (per stage);
 * ``roughness`` (per region and measurement point), ``chamfer`` (width distribution, when the task
   has chamfers), ``violations`` (per stage and over all process stages), ``process`` (pooled
-  commanded/achieved statistics), ``timing``, ``errors``.
+  commanded/achieved statistics), ``timing``; all over every row, error rows with what they
+  recorded before the error;
+* ``errors`` (one entry per error row), ``retried`` (rows that ended in an error before a
+  ``--resume`` ran them again: their ``earlier_errors``).
 
-``RATE = {"mean", "std", "n", "ci95": [lo, hi], "k", "groups"}``: ``mean`` is the mean over groups
-of each group's rate (the paper's convention), ``std`` the sample standard deviation (ddof=1)
-across groups (``None`` with one group), ``n``/``k`` the number of episodes/successes over all
-groups, ``ci95`` the Wilson score interval of k/n, ``groups`` the per-group rates.
+``RATE = {"mean", "std", "n", "ci95": [lo, hi], "k", "groups", "errors"}``: ``mean`` is the mean
+over groups of each group's rate (the paper's convention), ``std`` the sample standard deviation
+(ddof=1) across groups (``None`` with one group), ``n``/``k`` the number of episodes/successes over
+all groups, ``ci95`` the Wilson score interval of k/n, ``groups`` the per-group rates, ``errors``
+the error rows among the n episodes. The averages over stages count stage-episodes in ``k``/``n``,
+but their ``ci95`` treats the episode as the unit (:func:`episode_interval`): the stage outcomes of
+one episode are not independent.
 Violation rates are fractions of monitored control steps: ``mean`` pooled over all steps,
 ``std`` across groups, ``n`` steps, ``ci95`` ``None`` (steps of one episode are not independent).
 """
@@ -38,12 +47,18 @@ def wilson(k: int, n: int, z: float = Z95) -> list[float] | None:
         return None
     if not 0 <= k <= n:
         raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
-    p = k / n
+    return _wilson_p(k / n, n, z)
+
+
+def _wilson_p(p: float, n: float, z: float = Z95) -> list[float]:
+    """Wilson score interval of proportion ``p`` at (possibly effective, non-integer) sample size ``n``."""
     z2 = z * z
     denom = 1.0 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
-    return [max(0.0, centre - half), min(1.0, centre + half)]
+    lo = 0.0 if p <= 0 else max(0.0, centre - half)      # exact ends at 0/n and n/n (no rounding residue)
+    hi = 1.0 if p >= 1 else min(1.0, centre + half)
+    return [lo, hi]
 
 
 def _mean(xs):
@@ -63,31 +78,57 @@ def _round(x, d=6):
     return None if x is None else float(f"{x:.{d}g}")
 
 
-def group_rate(by_group: dict[int, list[bool]]) -> dict:
-    """RATE of boolean outcomes keyed by group (see module docstring)."""
+def episode_interval(episodes: list[list[bool]], z: float = Z95) -> list[float] | None:
+    """95% interval of the share of successes pooled over several outcomes per episode, with the
+    episode as the unit: the Wilson interval at Kish's effective sample size.
+
+    ``p`` is the pooled share; its variance comes from the spread of the episodes' own shares
+    (the ratio estimator over clusters); ``n_eff = p (1 - p) / var``, kept between the number of
+    episodes (the outcomes of an episode fully dependent) and the number of outcomes (all
+    independent). Where the variance is 0 (every outcome alike) ``n_eff`` is the number of
+    episodes: nothing in the data shows the outcomes of an episode to be independent.
+    """
+    episodes = [e for e in episodes if e]
+    if not episodes:
+        return None
+    m, n = len(episodes), sum(len(e) for e in episodes)
+    p = sum(sum(e) for e in episodes) / n
+    var = 0.0
+    if m > 1:
+        var = m / (m - 1) * sum((sum(e) - p * len(e)) ** 2 for e in episodes) / (n * n)
+    n_eff = p * (1 - p) / var if var > 0 else m
+    return _wilson_p(p, min(max(n_eff, m), n), z)
+
+
+def group_rate(by_group: dict[int, list[bool]], errors: int = 0) -> dict:
+    """RATE of boolean outcomes keyed by group (see module docstring); ``errors``: error rows among them."""
     groups = sorted(g for g, v in by_group.items() if v)
     per = [sum(by_group[g]) / len(by_group[g]) for g in groups]
     k = sum(sum(by_group[g]) for g in groups)
     n = sum(len(by_group[g]) for g in groups)
     ci = wilson(k, n)
     return {"mean": _round(_mean(per)), "std": _round(_sample_std(per)), "n": n,
-            "ci95": [_round(c) for c in ci] if ci else None, "k": k, "groups": [_round(x) for x in per]}
+            "ci95": [_round(c) for c in ci] if ci else None, "k": k, "groups": [_round(x) for x in per],
+            "errors": errors if n else 0}
 
 
-def _average_rate(rates: list[dict], by_group_list: list[dict[int, list[bool]]]) -> dict:
-    """Average over stages: mean of stage means; std across groups of each group's stage average."""
+def _average_rate(rates: list[dict], by_group_list: list[dict[int, list[bool]]], episodes: list[list[bool]],
+                  errors: int = 0) -> dict:
+    """Average over stages: mean of stage means; std across groups of each group's stage average;
+    k/n over stage-episodes; ``ci95`` from :func:`episode_interval` of the per-episode outcomes."""
     rates = [r for r in rates if r["n"]]
     if not rates:
-        return {"mean": None, "std": None, "n": 0, "ci95": None, "k": 0, "groups": []}
+        return {"mean": None, "std": None, "n": 0, "ci95": None, "k": 0, "groups": [], "errors": 0}
     groups = sorted({g for bg in by_group_list for g, v in bg.items() if v})
     per_group = []
     for g in groups:
         vals = [sum(bg[g]) / len(bg[g]) for bg in by_group_list if bg.get(g)]
         per_group.append(sum(vals) / len(vals))
     k, n = sum(r["k"] for r in rates), sum(r["n"] for r in rates)
-    ci = wilson(k, n)
+    ci = episode_interval(episodes)
     return {"mean": _round(_mean(r["mean"] for r in rates)), "std": _round(_sample_std(per_group)), "n": n,
-            "ci95": [_round(c) for c in ci] if ci else None, "k": k, "groups": [_round(x) for x in per_group]}
+            "ci95": [_round(c) for c in ci] if ci else None, "k": k, "groups": [_round(x) for x in per_group],
+            "errors": errors}
 
 
 def _shares(counter: Counter) -> dict:
@@ -137,6 +178,18 @@ def _single(rows: list[dict], key: str, given):
     return next(iter(vals)) if vals else None
 
 
+def _failures(r: dict, stages: list[str]) -> list[dict]:
+    """The row's failure events; an error row adds one (OTH, flag ``error``) for every workflow stage
+    it did not finish and has no event for (e.g. an error at reset records none)."""
+    fails = list(r.get("failures", []))
+    if r.get("status") == "ok":
+        return fails
+    have = {f["stage"] for f in fails if f.get("kind") == "stage"}
+    extra = [{"kind": "stage", "stage": s, "category": "OTH", "flags": ["error"], "signals": {}}
+             for s in stages if not r.get("success", {}).get(s, False) and s not in have]
+    return fails + extra
+
+
 def summarize(rows: list[dict], *, task: str | None = None, policy: str | None = None) -> dict:
     """The summary of one task x one policy (see module docstring)."""
     if task is not None:
@@ -145,28 +198,37 @@ def summarize(rows: list[dict], *, task: str | None = None, policy: str | None =
     policy = _single(rows, "policy", policy)
     ok = [r for r in rows if r.get("status") == "ok"]
     errors = [r for r in rows if r.get("status") != "ok"]
-    workflows = {tuple(r.get("workflow", ())) for r in ok}
+    n_err = len(errors)
+    workflows = {tuple(r.get("workflow", ())) for r in rows}
     if len(workflows) > 1:
         raise ValueError(f"rows mix workflows {sorted(workflows)}; summarize one workflow at a time")
-    stages = list(next(iter(workflows))) if workflows else list(rows[0].get("workflow", [])) if rows else []
+    stages = list(next(iter(workflows))) if workflows else []
     first = rows[0] if rows else {}
 
     def by_group(pred) -> dict[int, list[bool]]:
         out: dict[int, list[bool]] = defaultdict(list)
-        for r in ok:
+        for r in rows:
             out[int(r["group"])].append(bool(pred(r)))
         return dict(out)
 
-    succ_bg = {s: by_group(lambda r, s=s: r["success"].get(s, False)) for s in stages}
-    trans_bg = {s: by_group(lambda r, s=s: r["transition"].get(s, False)) for s in stages[1:]}
-    success = {s: group_rate(bg) for s, bg in succ_bg.items()}
-    transition = {s: group_rate(bg) for s, bg in trans_bg.items()}
+    def succ(r, s):
+        return bool(r.get("success", {}).get(s, False))
+
+    def trans(r, s):
+        return bool(r.get("transition", {}).get(s, False))
+
+    succ_bg = {s: by_group(lambda r, s=s: succ(r, s)) for s in stages}
+    trans_bg = {s: by_group(lambda r, s=s: trans(r, s)) for s in stages[1:]}
+    success = {s: group_rate(bg, n_err) for s, bg in succ_bg.items()}
+    transition = {s: group_rate(bg, n_err) for s, bg in trans_bg.items()}
+    succ_ep = [[succ(r, s) for s in stages] for r in rows]
+    trans_ep = [[trans(r, s) for s in stages[1:]] for r in rows]
 
     def wf_ok(r):
-        return all(r["success"].get(s, False) for s in stages)
+        return all(succ(r, s) for s in stages)
 
     def tr_ok(r):
-        return all(r["transition"].get(s, False) for s in stages[1:])
+        return all(trans(r, s) for s in stages[1:])
 
     def autonomous(r):
         return wf_ok(r) and tr_ok(r) and not any(v == "failed_transition" for v in r.get("prompt_reason", {}).values())
@@ -174,8 +236,8 @@ def summarize(rows: list[dict], *, task: str | None = None, policy: str | None =
     events = Counter()
     dominant = Counter()
     per_stage: dict[str, dict] = {s: {"stage": Counter(), "transition": Counter(), "flags": Counter()} for s in stages}
-    for r in ok:
-        fails = r.get("failures", [])
+    for r in rows:
+        fails = _failures(r, stages)
         for f in fails:
             events[f["category"]] += 1
             ps = per_stage.setdefault(f["stage"], {"stage": Counter(), "transition": Counter(), "flags": Counter()})
@@ -186,7 +248,7 @@ def summarize(rows: list[dict], *, task: str | None = None, policy: str | None =
                 ps["flags"][f"transition:{f.get('reason')}"] += 1
         if fails:
             dominant[fails[0]["category"]] += 1
-    prompted = {s: sum(r.get("prompt_reason", {}).get(s) == "failed_transition" for r in ok) for s in stages}
+    prompted = {s: sum(r.get("prompt_reason", {}).get(s) == "failed_transition" for r in rows) for s in stages}
 
     summary = {
         "schema": SUMMARY_SCHEMA,
@@ -194,39 +256,40 @@ def summarize(rows: list[dict], *, task: str | None = None, policy: str | None =
         "protocol": first.get("protocol"), "protocol_version": first.get("protocol_version"),
         "checkpoint": first.get("checkpoint"), "env_id": first.get("env_id"), "task_version": first.get("task_version"),
         "skipped": first.get("skipped", []),
-        "episodes": len(rows), "ok": len(ok), "groups": len({int(r["group"]) for r in ok}),
+        "episodes": len(rows), "ok": len(ok), "groups": len({int(r["group"]) for r in rows}),
         "errors": [{"group": r["group"], "trial": r["trial"], "seed": r["seed"],
                     **{k: (r.get("error") or {}).get(k) for k in ("where", "type", "message")}} for r in errors],
+        "retried": sum(bool(r.get("earlier_errors")) for r in rows),
         "success": success, "transition": transition,
-        "average": {"success": _average_rate(list(success.values()), list(succ_bg.values())),
-                    "transition": _average_rate(list(transition.values()), list(trans_bg.values()))},
-        "workflow_success": group_rate(by_group(wf_ok)),
-        "all_transitions": group_rate(by_group(tr_ok)) if len(stages) > 1 else None,
-        "autonomous_success": group_rate(by_group(autonomous)),
+        "average": {"success": _average_rate(list(success.values()), list(succ_bg.values()), succ_ep, n_err),
+                    "transition": _average_rate(list(transition.values()), list(trans_bg.values()), trans_ep, n_err)},
+        "workflow_success": group_rate(by_group(wf_ok), n_err),
+        "all_transitions": group_rate(by_group(tr_ok), n_err) if len(stages) > 1 else None,
+        "autonomous_success": group_rate(by_group(autonomous), n_err),
         "prompted": prompted,
         "failure_types": _shares(events),
         "dominant_failure": _shares(dominant),
         "failure_events": {s: {"stage": dict(v["stage"]), "transition": dict(v["transition"]),
                                "flags": dict(v["flags"].most_common())} for s, v in per_stage.items()},
-        "roughness": _roughness(ok, stages),
-        "chamfer": _chamfer(ok),
-        "violations": _violations(ok, stages),
-        "process": _process(ok, stages),
+        "roughness": _roughness(rows, stages),
+        "chamfer": _chamfer(rows),
+        "violations": _violations(rows, stages),
+        "process": _process(rows, stages),
         "timing": {"wall_s_total": _round(sum(r.get("wall_s", 0.0) for r in rows)),
                    "wall_s_mean": _round(_mean(r.get("wall_s", 0.0) for r in rows)),
-                   "steps_mean": _round(_mean(r.get("steps", 0) for r in ok)),
-                   "sim_time_s_mean": _round(_mean(r.get("sim_time_s") or 0.0 for r in ok))},
+                   "steps_mean": _round(_mean(r.get("steps", 0) for r in rows)),
+                   "sim_time_s_mean": _round(_mean(r.get("sim_time_s") or 0.0 for r in rows))},
     }
     return summary
 
 
-def _roughness(ok: list[dict], stages: list[str]) -> dict:
+def _roughness(rows: list[dict], stages: list[str]) -> dict:
     out = {}
-    where = {reg: x.get("stage") for r in ok for reg, x in r.get("ra_points", {}).items()}
+    where = {reg: x.get("stage") for r in rows for reg, x in r.get("ra_points", {}).items()}
     order = {s: i for i, s in enumerate(stages)}
     regions = sorted(where, key=lambda reg: (order.get(where[reg], len(order)), reg))
     for reg in regions:
-        recs = [r["ra_points"][reg] for r in ok if reg in r.get("ra_points", {})]
+        recs = [r["ra_points"][reg] for r in rows if reg in r.get("ra_points", {})]
         spec = recs[0]
         target, tol = spec.get("target"), spec.get("log_tolerance")
         npts = max(len(x.get("final") or []) for x in recs)
@@ -252,8 +315,8 @@ def _roughness(ok: list[dict], stages: list[str]) -> dict:
     return out
 
 
-def _chamfer(ok: list[dict]) -> dict | None:
-    recs = [r["chamfer"] for r in ok if r.get("chamfer") and r["chamfer"].get("width_mm")]
+def _chamfer(rows: list[dict]) -> dict | None:
+    recs = [r["chamfer"] for r in rows if r.get("chamfer") and r["chamfer"].get("width_mm")]
     if not recs:
         return None
     n = max(len(x["width_mm"]) for x in recs)
@@ -270,17 +333,17 @@ def _chamfer(ok: list[dict]) -> dict | None:
             "initial_mm": _dist([v for x in recs for v in (x.get("initial") or []) if v is not None])}
 
 
-def _violations(ok: list[dict], stages: list[str]) -> dict:
+def _violations(rows: list[dict], stages: list[str]) -> dict:
     from .runner import VIOLATIONS
 
     names = VIOLATIONS + ("any",)
     out = {}
-    pstages = [s for s in stages if any(s in r.get("process", {}) for r in ok)]
+    pstages = [s for s in stages if any(s in r.get("process", {}) for r in rows)]
     for label, subset in [(s, [s]) for s in pstages] + ([("all", pstages)] if pstages else []):
         steps_g: dict[int, int] = defaultdict(int)
         viol_g: dict[str, dict[int, int]] = {v: defaultdict(int) for v in names}
         checked = set()
-        for r in ok:
+        for r in rows:
             for s in subset:
                 p = r.get("process", {}).get(s)
                 if not p:
@@ -302,10 +365,10 @@ def _violations(ok: list[dict], stages: list[str]) -> dict:
     return out
 
 
-def _process(ok: list[dict], stages: list[str]) -> dict:
+def _process(rows: list[dict], stages: list[str]) -> dict:
     out = {}
     for s in stages:
-        recs = [r["process"][s] for r in ok if s in r.get("process", {})]
+        recs = [r["process"][s] for r in rows if s in r.get("process", {})]
         if not recs:
             continue
         out[s] = {"steps": sum(x["steps"] for x in recs),

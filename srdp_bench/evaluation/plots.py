@@ -83,7 +83,9 @@ def success_transition_png(entries: list[tuple[str, dict]], path: Path, title: s
                 means.append(r["mean"] if r and r.get("mean") is not None else 0.0)
                 errs.append(r["std"] if r and r.get("std") is not None else 0.0)
             xs = [j + (i - (m - 1) / 2) * width for j in range(len(keys))]
-            ax.bar(xs, means, width=width * 0.95, yerr=errs, capsize=3, label=label)
+            n_err = len(s.get("errors") or [])
+            ax.bar(xs, means, width=width * 0.95, yerr=errs, capsize=3,
+                   label=label + (f" ({n_err} error rows: failures)" if n_err else ""))
         ax.set_xticks(range(len(keys)))
         ax.set_xticklabels(xlabels, fontsize=8, rotation=15)
         ax.set_ylim(0, 1.1)
@@ -183,12 +185,11 @@ def write_run_plots(summary: dict, rows: list[dict], out_dir: Path) -> list[Path
     """The run directory's figures; returns the paths written."""
     out_dir = Path(out_dir)
     label = summary["policy"] or "policy"
-    ok = [r for r in rows if r.get("status") == "ok"]
     title = f"{summary['task']} — {label}"
     paths = [failure_types_png([(title, [(label, summary)])], out_dir / "failure_types.png"),
              success_transition_png([(label, summary)], out_dir / "success_transition.png", title)]
-    for p in (roughness_png([(label, summary, ok)], out_dir / "roughness_points.png", title),
-              chamfer_png([(label, summary, ok)], out_dir / "chamfer_widths.png", title)):
+    for p in (roughness_png([(label, summary, rows)], out_dir / "roughness_points.png", title),
+              chamfer_png([(label, summary, rows)], out_dir / "chamfer_widths.png", title)):
         if p is not None:
             paths.append(p)
     return paths
@@ -205,7 +206,7 @@ def write_compare_plots(by_task: dict[str, dict[str, dict]], rows: dict[str, dic
     for t in tasks:
         entries = [(p, by_task[t][p]) for p in policies if p in by_task[t]]
         paths.append(success_transition_png(entries, out_dir / f"success_transition_{t}.png", t))
-        tri = [(p, s, [r for r in rows[t][p] if r.get("status") == "ok"]) for p, s in entries]
+        tri = [(p, s, rows[t][p]) for p, s in entries]
         for p in (roughness_png(tri, out_dir / f"roughness_points_{t}.png", t),
                   chamfer_png(tri, out_dir / f"chamfer_widths_{t}.png", t)):
             if p is not None:

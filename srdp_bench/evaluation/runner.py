@@ -31,8 +31,9 @@ Per episode (one env, ``num_envs == 1``):
   (against the previous step's command), and the roughness band of the task's *nominal* law
   ``target_ra * exp(+-log_tolerance)``. Commanded and achieved (``info`` force/feed/spindle_rpm)
   statistics are kept per stage.
-* A policy (or env) that raises ends the episode with an ``error`` row (traceback summary); the
-  caller's loop goes on with the next episode.
+* A policy (or env) that raises anything but ``KeyboardInterrupt`` (``sys.exit`` included) ends
+  the episode with an ``error`` row (traceback summary); the caller's loop goes on with the next
+  episode. Error rows count as failures of every stage they did not finish (``metrics``).
 """
 
 from __future__ import annotations
@@ -369,7 +370,9 @@ def run_episode(env, policy, episode: Episode, *, task_info: TaskInfo | None = N
                 break
             where = "harness.prompt"
             enter()
-    except Exception as exc:  # noqa: BLE001 - a failing policy must not stop the run
+    except KeyboardInterrupt:
+        raise                        # Ctrl-C stops the run; the rows written so far stay
+    except BaseException as exc:  # noqa: BLE001 - a failing policy (even one calling sys.exit) must not stop the run
         tb = traceback.format_exception(type(exc), exc, exc.__traceback__)
         lines = "".join(tb).rstrip().splitlines()
         row["status"] = "error"
@@ -485,12 +488,13 @@ def run_episodes(env, policy, episodes: list[Episode], *, workflow: Iterable[str
 
 
 def running_postfix(rows: list[dict]) -> dict:
-    """Running success figures for a progress bar: mean stage success, workflow k/n, errors."""
-    ok = [r for r in rows if r.get("status") == "ok"]
-    vals = [v for r in ok for v in r.get("success", {}).values()]
-    wf = sum(bool(r.get("success")) and all(r["success"].values()) for r in ok)
-    out = {"stage_succ": f"{(sum(vals) / len(vals)) if vals else 0:.2f}", "workflow": f"{wf}/{len(ok)}"}
-    err = len(rows) - len(ok)
+    """Running success figures for a progress bar: mean stage success, workflow k/n, errors (error
+    rows count as failures of the stages they did not finish)."""
+    per = [[bool(r.get("success", {}).get(s, False)) for s in r.get("workflow") or ()] for r in rows]
+    vals = [v for p in per for v in p]
+    wf = sum(bool(p) and all(p) for p in per)
+    out = {"stage_succ": f"{(sum(vals) / len(vals)) if vals else 0:.2f}", "workflow": f"{wf}/{len(rows)}"}
+    err = sum(r.get("status") != "ok" for r in rows)
     if err:
         out["errors"] = err
     return out

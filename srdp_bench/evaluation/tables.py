@@ -1,5 +1,8 @@
 """Markdown tables from summaries (the same text prints to the console).
 
+Error rows count as failures of every stage they did not finish; every rate with error rows
+among its episodes says how many (``(E err)`` beside it).
+
 * :func:`run_tables` (one task x one policy): per-stage success and transition success in the
   paper's Table 2/3 layout (mean ± std over groups, Average column), Wilson 95% intervals, the
   failure-type distribution, failure events per stage, roughness per measurement point, chamfer
@@ -24,10 +27,16 @@ def fmt(x, d: int = 2) -> str:
     return "--" if x is None else f"{x:.{d}f}"
 
 
+def err_note(r: dict | None) -> str:
+    """`` (E err)`` for a rate with E error rows among its episodes, else nothing."""
+    return f" ({r['errors']} err)" if r and r.get("errors") else ""
+
+
 def fmt_rate(r: dict | None, d: int = 2) -> str:
     if not r or r.get("mean") is None:
         return "--"
-    return f"{r['mean']:.{d}f}" if r.get("std") is None else f"{r['mean']:.{d}f} ± {r['std']:.{d}f}"
+    body = f"{r['mean']:.{d}f}" if r.get("std") is None else f"{r['mean']:.{d}f} ± {r['std']:.{d}f}"
+    return body + err_note(r)
 
 
 def fmt_ci(r: dict | None) -> str:
@@ -38,7 +47,7 @@ def fmt_ci(r: dict | None) -> str:
 
 
 def fmt_kn(r: dict | None) -> str:
-    return "--" if not r or not r.get("n") else f"{r['k']}/{r['n']}"
+    return "--" if not r or not r.get("n") else f"{r['k']}/{r['n']}{err_note(r)}"
 
 
 def pct(x) -> str:
@@ -64,10 +73,11 @@ def success_table(task: str, entries: list[tuple[str, dict]]) -> str:
     rows = []
     for i, (label, s) in enumerate(entries):
         rows.append([task if i == 0 else "", label, "Succ. Rate (↑)"]
-                    + [fmt_rate(s["success"].get(st)) for st in stages] + [fmt(s["average"]["success"]["mean"])])
+                    + [fmt_rate(s["success"].get(st)) for st in stages]
+                    + [fmt(s["average"]["success"]["mean"]) + err_note(s["average"]["success"])])
         rows.append(["", "", "Transition Succ (↑)"]
                     + ["--" if j == 0 else fmt_rate(s["transition"].get(st)) for j, st in enumerate(stages)]
-                    + [fmt(s["average"]["transition"]["mean"])])
+                    + [fmt(s["average"]["transition"]["mean"]) + err_note(s["average"]["transition"])])
     return _table(header, rows)
 
 
@@ -160,8 +170,10 @@ def run_tables(s: dict) -> str:
     """All tables of one run (task x policy) as Markdown."""
     head = (f"## {s['task']} — {s['policy']}\n\n"
             f"Protocol `{s.get('protocol')}` ({s.get('protocol_version')}), env `{s.get('env_id')}` "
-            f"({s.get('task_version')}); {s['ok']} episodes in {s['groups']} group(s)"
-            + (f", {len(s['errors'])} error row(s) left out" if s["errors"] else "")
+            f"({s.get('task_version')}); {s['episodes']} episodes in {s['groups']} group(s)"
+            + (f", {len(s['errors'])} of them error row(s), counted as failures of every stage they did not finish"
+               if s["errors"] else "")
+            + (f"; {s['retried']} episode(s) run again by --resume after an error row" if s.get("retried") else "")
             + (f"; checkpoint `{s['checkpoint']}`" if s.get("checkpoint") else "")
             + (f"; workflow skips {', '.join(s['skipped'])}" if s.get("skipped") else "") + ".")
     parts = [head, "### Per-stage success and transition success (mean ± std over groups)",
@@ -178,7 +190,8 @@ def run_tables(s: dict) -> str:
                  fmt_kn(s["all_transitions"]), fmt_ci(s["all_transitions"]), ""])
     rows.append(["**Autonomous (no prompt, all ok)**", fmt_kn(s["autonomous_success"]),
                  fmt_ci(s["autonomous_success"]), "", "", ""])
-    parts += ["### Counts and Wilson 95% intervals (all episodes)",
+    parts += ["### Counts and 95% intervals (all episodes; per stage: Wilson; averages over stages: "
+              "episode-level, see docs/evaluation.md)",
               _table(["Stage", "Succ. k/n", "Succ. 95% CI", "Trans. k/n", "Trans. 95% CI", "Prompted"], rows)]
     parts += ["### Failure-type distribution (share of failure events: failed subtasks and transitions)",
               failure_table([(s["policy"], s)]),
@@ -262,5 +275,6 @@ def compare_tables(by_task: dict[str, dict[str, dict]], policies: list[str], *, 
             parts += ["### Chamfer widths (mm)", chamfer_table(entries)]
         errs = [(p, len(s["errors"])) for p, s in entries if s["errors"]]
         if errs:
-            parts.append("Error rows left out: " + ", ".join(f"{p} {n}" for p, n in errs) + ".")
+            parts.append("Error rows (counted as failures of every stage they did not finish): "
+                         + ", ".join(f"{p} {n}" for p, n in errs) + ".")
     return "\n\n".join(parts) + "\n"
