@@ -9,8 +9,12 @@
 Outputs per run directory (one task x one policy; ``DIR`` for one task, ``DIR/<task>`` for
 ``--task all``, ``DIR/<policy>[/<task>]`` under ``--compare``/``--ablation``): ``episodes.jsonl``,
 ``run.json``, ``summary.json``, ``tables.md`` and PNG figures; comparisons add ``DIR/tables.md``,
-``DIR/compare.json`` and comparison PNGs. Exit status 2 for an unknown policy, task or protocol,
-bad flags, a missing or corrupt checkpoint or results file, or a resume that does not match.
+``DIR/compare.json`` and comparison PNGs. Exit status 2, with one line naming the flag or file and
+the cause, for an unknown policy, task or protocol, bad flags (empty ``--seeds`` included), a
+missing, corrupt or directory checkpoint, an unusable ``--out`` (a file, under a file, not
+writable, or holding an earlier run without ``--resume``/``--overwrite``), a corrupt results file,
+or a resume that does not match (the message lists what differs). Ctrl-C stops the run with the
+rows written so far kept (exit status 130).
 Everything else lives in :mod:`srdp_bench.evaluation`; the user guide is ``docs/evaluation.md``.
 """
 
@@ -49,7 +53,11 @@ class EvalConfig:
     out: Path = Path("runs/eval")
     """output directory"""
     resume: bool = False
-    """continue the run in --out: run only the planned episodes that have no row yet"""
+    """continue the run in --out: run the planned episodes that have no row yet (and retry error rows)"""
+    overwrite: bool = False
+    """start afresh in an --out that holds an earlier run, moving that run to --out/previous/<time>/"""
+    retry_errors: int = 1
+    """with --resume: run an episode whose row is an error again up to N times (0: keep error rows)"""
     shard: Optional[str] = None
     """i/n: run only every n-th planned episode starting at i, into a shard file (then: merge)"""
     workers: int = 1
@@ -100,14 +108,14 @@ def _say(text: str) -> None:
     print(text, flush=True)
 
 
-def _child_args(cfg: EvalConfig, policy: str, out: Path, protocol: str) -> list[str]:
+def _child_args(cfg: EvalConfig, policy: str, out: Path, protocol: str, retry: int) -> list[str]:
     args = ["--policy", policy, "--task", cfg.task, "--protocol", protocol, "--out", str(out), "--resume",
-            "--no-progress", "--workers", "1", "--no-plots"]
+            "--no-progress", "--workers", "1", "--no-plots", "--retry-errors", str(retry)]
     if cfg.protocol_file:
         args += ["--protocol-file", str(cfg.protocol_file)]
     if cfg.quick:
         args.append("--quick")
-    if cfg.seeds:
+    if cfg.seeds is not None:
         args += ["--seeds", cfg.seeds]
     if cfg.checkpoint:
         args += ["--checkpoint", cfg.checkpoint]
@@ -132,7 +140,9 @@ def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadErro
         raise UsageError(str(exc)) from None
     except (PolicyLoadError, FileNotFoundError) as exc:
         raise UsageError(f"cannot load policy {name!r}: {exc}") from None
-    except Exception as exc:  # noqa: BLE001 - e.g. no scripted expert for this task, a checkpoint given to it
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - e.g. no expert for this task, a checkpoint given to it, sys.exit
         raise UsageError(f"cannot build policy {name!r} for task {sp.task!r}: {type(exc).__name__}: {exc}") from None
 
 
@@ -145,7 +155,9 @@ def run_main(cfg: EvalConfig) -> int:
     for mod in cfg.plugin:
         try:
             importlib.import_module(mod)
-        except Exception as exc:  # noqa: BLE001
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - sys.exit in a plugin included
             raise UsageError(f"--plugin {mod!r} failed to import: {type(exc).__name__}: {exc}") from None
     proto_name = cfg.protocol or ("ablation" if cfg.ablation else "paper")
     try:
@@ -153,7 +165,7 @@ def run_main(cfg: EvalConfig) -> int:
     except P.ProtocolError as exc:
         raise UsageError(str(exc)) from None
     try:
-        seeds = P.parse_seeds(cfg.seeds) if cfg.seeds else None
+        seeds = P.parse_seeds(cfg.seeds) if cfg.seeds is not None else None
         shard = P.parse_shard(cfg.shard) if cfg.shard else None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -161,6 +173,12 @@ def run_main(cfg: EvalConfig) -> int:
         raise UsageError("--workers must be >= 1")
     if shard and cfg.workers > 1:
         raise UsageError("--shard and --workers > 1 exclude each other (the workers are the shards)")
+    if cfg.retry_errors < 0:
+        raise UsageError(f"--retry-errors must be >= 0, got {cfg.retry_errors}")
+    if cfg.overwrite and cfg.resume:
+        raise UsageError("--overwrite and --resume exclude each other (move the earlier run aside, or continue it)")
+    if cfg.overwrite and shard:
+        raise UsageError("--overwrite moves a whole run aside: use it without --shard (e.g. with --workers)")
 
     from srdp_bench.evaluation.runner import make_task_env, task_env_ids
 
@@ -190,7 +208,13 @@ def run_main(cfg: EvalConfig) -> int:
     if comparing and shard:
         raise UsageError("--shard runs one policy; use --workers with --compare")
     ckpts = _checkpoints(cfg.checkpoint, tasks)
-    resume = cfg.resume or comparing
+    for path in {c for c in ckpts.values() if c}:
+        if Path(path).is_dir():
+            raise UsageError(f"--checkpoint {path}: is a directory, not a checkpoint file")
+        if not Path(path).exists():
+            raise UsageError(f"--checkpoint {path}: no such file")
+    resume = (cfg.resume or comparing) and not cfg.overwrite
+    retry = cfg.retry_errors if resume else 0
     root = Path(cfg.out)
 
     def base_of(p: str) -> Path:
@@ -209,9 +233,12 @@ def run_main(cfg: EvalConfig) -> int:
     for p in policies:
         for sp in specs[p]:
             try:
+                S.writable_dir(sp.run_dir)
                 if resume:
                     S.check_manifest(sp.run_dir, sp.manifest())
-                missing = S.todo(sp, resume=resume, shard=shard)
+                else:
+                    S.check_fresh(sp, overwrite=cfg.overwrite, shard=shard)
+                missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
             except R.RowsFileError as exc:
                 raise UsageError(str(exc)) from None
             except S.ResumeMismatch as exc:
@@ -222,7 +249,7 @@ def run_main(cfg: EvalConfig) -> int:
                     raise UsageError(str(UnknownPolicyError(f"unknown policy {p!r}; valid: {', '.join(known)}")))
 
     for p in policies:
-        todo_total = sum(len(S.todo(sp, resume=resume)) for sp in specs[p])
+        todo_total = sum(len(S.todo(sp, resume=resume, retry_errors=retry)) for sp in specs[p])
         if cfg.workers > 1 and todo_total:
             for sp in specs[p]:     # fail here, not in every worker, on a bad checkpoint or workflow
                 env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
@@ -231,9 +258,9 @@ def run_main(cfg: EvalConfig) -> int:
                 finally:
                     env.close()
             for sp in specs[p]:
-                S.prepare(sp, resume=resume)
+                S.prepare(sp, resume=resume, overwrite=cfg.overwrite)
             n = min(cfg.workers, todo_total)
-            rc = S.run_workers(_child_args(cfg, p, base_of(p), proto.name), n, [sp.run_dir for sp in specs[p]],
+            rc = S.run_workers(_child_args(cfg, p, base_of(p), proto.name, retry), n, [sp.run_dir for sp in specs[p]],
                                todo_total, progress=cfg.progress, log_dir=base_of(p) / ".logs")
             if rc == 2:
                 return 2
@@ -245,7 +272,7 @@ def run_main(cfg: EvalConfig) -> int:
         built = []      # every env and policy first, so that a bad checkpoint fails before any episode runs
         try:
             for sp in specs[p]:
-                missing = S.todo(sp, resume=resume, shard=shard)
+                missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
                 if not missing:
                     if resume and not shard:
                         S.prepare(sp, resume=True)
@@ -254,9 +281,9 @@ def run_main(cfg: EvalConfig) -> int:
                 built.append((sp, env, None))
                 built[-1] = (sp, env, _build_policy(p, env, sp, make_policy, UnknownPolicyError, PolicyLoadError))
             for sp, env, policy in built:
-                target = S.prepare(sp, resume=resume, shard=shard)
-                missing = S.todo(sp, resume=True, shard=shard) if resume else S.todo(sp, resume=False, shard=shard)
-                S.run_spec(sp, policy, env, missing, target, progress=cfg.progress)
+                target = S.prepare(sp, resume=resume, shard=shard, overwrite=cfg.overwrite)
+                missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
+                S.run_spec(sp, policy, env, missing, target, progress=cfg.progress, retry_errors=retry)
         finally:
             for _, env, _ in built:
                 env.close()
@@ -330,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from srdp_bench.evaluation.protocol import ProtocolError
     from srdp_bench.evaluation.rows import RowsFileError
-    from srdp_bench.evaluation.session import ResumeMismatch
+    from srdp_bench.evaluation.session import OutDirError, ResumeMismatch
 
     torch.set_num_threads(1)
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -338,9 +365,12 @@ def main(argv: list[str] | None = None) -> int:
         if argv and argv[0] == "merge":
             return merge_main(tyro.cli(MergeConfig, args=argv[1:], prog="python -m srdp_bench.eval merge"))
         return run_main(tyro.cli(EvalConfig, args=argv, prog="python -m srdp_bench.eval"))
-    except (UsageError, ProtocolError, RowsFileError, ResumeMismatch) as exc:
+    except (UsageError, ProtocolError, RowsFileError, ResumeMismatch, OutDirError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted: the rows written so far are kept; continue with --resume", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -216,9 +216,14 @@ def test_corrupt_results_and_mismatched_resume_exit_2(proto, single, tmp_path, c
     shutil.copytree(single, d2)
     assert ev(proto, "--policy", "test-hold2", "--out", str(d2), "--resume") == 2
     assert "refusing to resume" in capsys.readouterr().err
-    # a fresh run in the same folder keeps the old rows aside
-    assert ev(proto, "--policy", "test-hold2", "--out", str(d2), "--quick", "--no-plots") == 0
-    assert len(R.read_rows(d2 / "episodes.prev.jsonl")) == 4 and len(R.read_rows(d2 / "episodes.jsonl")) == 2
+    # a fresh run in the same folder is refused; --overwrite moves the earlier run aside, whole
+    before = (d2 / "episodes.jsonl").read_bytes()
+    assert ev(proto, "--policy", "test-hold2", "--out", str(d2), "--quick", "--no-plots") == 2
+    assert "--resume" in capsys.readouterr().err and (d2 / "episodes.jsonl").read_bytes() == before
+    assert ev(proto, "--policy", "test-hold2", "--out", str(d2), "--quick", "--no-plots", "--overwrite") == 0
+    (old,) = (d2 / "previous").iterdir()
+    assert (old / "episodes.jsonl").read_bytes() == before and (old / "run.json").is_file()
+    assert len(R.read_rows(d2 / "episodes.jsonl")) == 2
 
 
 def test_compare_and_ablation(proto, tmp_path):

@@ -7,7 +7,9 @@
   trace of an interrupted append: with ``repair=True`` it is cut off (the episode is re-run), else
   it is ignored. Any other bad line is corruption and raises :class:`RowsFileError` naming the
   file and the line number.
-* Rows are identified by :func:`row_key` = ``(task, group, trial, seed)``.
+* Rows are identified by :func:`row_key` = ``(task, group, trial, seed)``. A key has one row,
+  except after a ``--resume`` retried an error row: the retry appends a newer row (which carries
+  the earlier errors in ``earlier_errors``), and the newest row of a key is the one that counts.
 * Shard runs append to ``episodes.shard-<i>-of-<n>.jsonl`` beside ``episodes.jsonl``;
   :func:`merge_dir` folds every shard file into ``episodes.jsonl`` (deduplicated by key, a shard's
   row winning over an older one in ``episodes.jsonl``; protocol order), replacing it atomically,
@@ -114,29 +116,30 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 
 def dedupe(rows: list[dict]) -> tuple[list[dict], int]:
-    """Keep the first row of every key; returns (rows, number dropped)."""
-    seen: set = set()
-    out = []
+    """Keep the last (newest) row of every key; returns (rows, number dropped)."""
+    latest: dict = {}
     for r in rows:
-        k = row_key(r)
-        if k in seen:
-            continue
-        seen.add(k)
-        out.append(r)
-    return out, len(rows) - len(out)
+        latest[row_key(r)] = r
+    return list(latest.values()), len(rows) - len(latest)
 
 
 def all_rows(run_dir: Path, *, repair: bool = False) -> list[dict]:
-    """Rows of every shard file and ``episodes.jsonl`` in ``run_dir``, deduplicated, protocol order.
+    """Rows of ``episodes.jsonl`` and every shard file in ``run_dir``, deduplicated, protocol order.
 
-    A key present in a shard file and in ``episodes.jsonl`` keeps the shard's row (the newer run).
+    A key present in a shard file and in ``episodes.jsonl`` keeps the shard's row (the newer run);
+    a key twice in one file keeps its later row (a retry of an error row).
     """
     run_dir = Path(run_dir)
-    rows: list[dict] = []
+    rows = read_rows(run_dir / ROWS_FILE, repair=repair)
     for p in shard_files(run_dir):
         rows += read_rows(p, repair=repair)
-    rows += read_rows(run_dir / ROWS_FILE, repair=repair)
     return sort_rows(dedupe(rows)[0])
+
+
+def rows_count(run_dir: Path) -> int:
+    """Number of rows (lines) in ``episodes.jsonl`` and the shard files of ``run_dir`` (read-only)."""
+    run_dir = Path(run_dir)
+    return sum(len(read_rows(p)) for p in [run_dir / ROWS_FILE, *shard_files(run_dir)])
 
 
 def merge_dir(run_dir: Path) -> list[dict]:

@@ -1,14 +1,18 @@
 """Run directories: fresh start or resume, shard files, worker processes, final outputs.
 
-A *run directory* holds one task x one policy: ``run.json`` (what was run: policy, checkpoint,
-protocol and version, workflow, prompting, step limit), ``episodes.jsonl`` (the rows),
-``summary.json``, ``tables.md`` and the PNGs. Everything but ``run.json`` and the rows is
-recomputed from the rows by :func:`finalize`.
+A *run directory* holds one task x one policy: ``run.json`` (what was run: policy, checkpoint and
+its hash, protocol and version, workflow, prompting, step limit, task version, the seed plan),
+``episodes.jsonl`` (the rows), ``summary.json``, ``tables.md`` and the PNGs. Everything but
+``run.json`` and the rows is recomputed from the rows by :func:`finalize`.
 
-* Fresh start (no ``--resume``): existing rows (main and shard files) are kept in
-  ``episodes.prev.jsonl`` and the derived outputs are removed.
-* ``--resume``: ``run.json`` must match (else :class:`ResumeMismatch`), shard files are folded in,
-  a torn last line is cut off, and only the planned episodes without a row are run.
+* Fresh start (no ``--resume``): a directory that already holds a run (rows or derived outputs)
+  is refused (:class:`OutDirError`) unless ``overwrite``: then the earlier run moves, whole, to
+  ``previous/<UTC time>/`` inside the directory (:func:`move_aside`); nothing is deleted.
+* ``--resume``: ``run.json`` and the rows must match what is asked (:func:`check_manifest`, else
+  :class:`ResumeMismatch` listing every difference; the seed plan may grow, never change), shard
+  files are folded in, a torn last line is cut off, and the planned episodes without a row run,
+  as do those whose row is an error (up to ``retry_errors`` times; the new row keeps the earlier
+  errors in ``earlier_errors``).
 * ``--shard i/n``: runs episodes i, i+n, ... that have no row, appending to
   ``episodes.shard-i-of-n.jsonl``; ``merge`` (:func:`srdp_bench.evaluation.rows.merge_dir` +
   :func:`finalize`) folds the shards in.
@@ -27,18 +31,27 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+from srdp_bench.atomic_io import FolderError, check_writable_folder
+
 from . import rows as R
 from .protocol import Episode, Protocol, select_shard
 
 MANIFEST = "run.json"
+PREVIOUS = "previous"
 DERIVED = ("summary.json", "tables.md", "failure_types.png", "success_transition.png", "roughness_points.png",
            "chamfer_widths.png")
 RESUME_KEYS = ("policy", "checkpoint", "task", "protocol", "protocol_version", "workflow", "prompting",
                "max_episode_steps")
+#: compared on --resume where the earlier run.json has them (older run directories lack them)
+RESUME_KEYS_IF_RECORDED = ("checkpoint_sha256", "task_version")
 
 
 class ResumeMismatch(ValueError):
-    """``--resume`` on a directory whose ``run.json`` describes a different run."""
+    """``--resume`` on a directory whose ``run.json`` or rows describe a different run."""
+
+
+class OutDirError(ValueError):
+    """An ``--out`` directory that cannot be used as asked (not a folder, not writable, holds a run)."""
 
 
 @dataclass
@@ -60,21 +73,38 @@ class RunSpec:
     def max_episode_steps(self):
         return self.protocol.task(self.task).max_episode_steps if self.task in self.protocol.tasks else None
 
+    def plan(self) -> list[list[int]]:
+        """The planned episodes as ``[group, trial, seed]`` (the task is the run directory's)."""
+        return [[e.group, e.trial, e.seed] for e in self.episodes]
+
     def manifest(self) -> dict:
         from srdp_bench import __version__
-        from srdp_bench.provenance import collect
+        from srdp_bench.provenance import collect, sha256_file
 
-        return {"schema": 1, "policy": self.policy, "checkpoint": self.checkpoint, "task": self.task,
+        ckpt = Path(self.checkpoint) if self.checkpoint else None
+        return {"schema": 1, "policy": self.policy, "checkpoint": self.checkpoint,
+                "checkpoint_sha256": sha256_file(ckpt) if ckpt is not None and ckpt.is_file() else None,
+                "task": self.task, "task_version": task_version(self.task),
                 "protocol": self.protocol.name, "protocol_version": self.protocol.version,
                 "protocol_file": _shown_path(self.protocol.path),
                 "workflow": list(self.workflow) if self.workflow else None, "prompting": self.prompting,
-                "max_episode_steps": self.max_episode_steps, "seeds": self.seeds_source,
+                "max_episode_steps": self.max_episode_steps, "seeds": self.seeds_source, "plan": self.plan(),
                 "srdp_bench_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                 "provenance": collect(argv=sys.argv, checkpoint=self.checkpoint)}
 
     def row_meta(self) -> dict:
         return {"policy": self.policy, "checkpoint": self.checkpoint, "protocol": self.protocol.name,
                 "protocol_version": self.protocol.version}
+
+
+def task_version(task: str) -> str | None:
+    """The version in the task's data file (what the rows will carry), None for a task without one."""
+    try:
+        from srdp_bench.tasks.task_config import load_task_config
+
+        return str(load_task_config(task).version)
+    except Exception:  # noqa: BLE001 - a task registered by a plugin may have no data file
+        return None
 
 
 def _shown_path(path) -> str:
@@ -87,7 +117,71 @@ def _shown_path(path) -> str:
         return str(path)
 
 
+# ---------------------------------------------------------------------------- checks
+def writable_dir(d: Path) -> None:
+    """:func:`srdp_bench.atomic_io.check_writable_folder` for ``--out`` (:class:`OutDirError` if not)."""
+    try:
+        check_writable_folder(d, "--out")
+    except FolderError as exc:
+        raise OutDirError(str(exc)) from None
+
+
+def earlier_run(run_dir: Path, shard: tuple[int, int] | None = None) -> list[Path]:
+    """Files of ``run_dir`` that a fresh run would replace: rows files that hold something and derived
+    outputs (with ``shard``: the main rows file and that shard's file only; the other shards are
+    the same run's)."""
+    d = Path(run_dir)
+    rows = [d / R.ROWS_FILE, *([R.shard_file(d, *shard)] if shard else R.shard_files(d))]
+    out = [p for p in rows if p.is_file() and p.stat().st_size > 0]
+    if not shard:
+        out += [d / name for name in DERIVED if (d / name).exists()]
+    return out
+
+
+def _other_shards(run_dir: Path, shard: tuple[int, int] | None) -> list[Path]:
+    """Shard files of ``run_dir`` other than ``shard``'s ([] without a shard)."""
+    return [f for f in R.shard_files(run_dir) if f != R.shard_file(run_dir, *shard)] if shard else []
+
+
+def check_fresh(spec: RunSpec, *, overwrite: bool, shard: tuple[int, int] | None = None) -> None:
+    """Refuse a fresh run into a directory that holds an earlier run (unless ``overwrite``); a fresh
+    shard beside other shards' files must be their run."""
+    held = earlier_run(spec.run_dir, shard)
+    if held and not overwrite:
+        n = sum(p.read_bytes().count(b"\n") for p in held if p.name.endswith(".jsonl"))
+        raise OutDirError(f"--out {spec.run_dir}: it holds an earlier run ({n} row(s); {held[0].name}"
+                          f"{' and more' if len(held) > 1 else ''}); use --resume to continue it, or --overwrite "
+                          f"to move it to {Path(spec.run_dir) / PREVIOUS}/ and start afresh")
+    if _other_shards(spec.run_dir, shard):
+        check_manifest(spec.run_dir, spec.manifest())
+
+
+def _describe_plan(keys: list) -> str:
+    seeds = [k[-1] for k in keys]
+    shown = ", ".join(map(str, seeds[:6])) + (", ..." if len(seeds) > 6 else "")
+    return f"{len(keys)} episode(s), seeds {shown}"
+
+
+def manifest_diff(old: dict, new: dict, rows: list[dict]) -> list[str]:
+    """What differs between an earlier run (its run.json and rows) and the run asked for now."""
+    diff = [f"{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in RESUME_KEYS if old.get(k) != new.get(k)]
+    diff += [f"{k}: {old[k]!r} there, {new.get(k)!r} now" for k in RESUME_KEYS_IF_RECORDED
+             if k in old and old[k] != new.get(k)]
+    plan = {tuple(k) for k in new["plan"]}
+    outside = [k for k in old.get("plan") or [] if tuple(k) not in plan]
+    outside += [[r["group"], r["trial"], r["seed"]] for r in rows
+                if (r["group"], r["trial"], r["seed"]) not in plan and [r["group"], r["trial"], r["seed"]] not in outside]
+    if outside:
+        diff.append(f"seed plan: {_describe_plan(outside)} of the earlier run are not in this plan "
+                    f"({_describe_plan(new['plan'])})")
+    versions = sorted({str(r.get("task_version")) for r in rows} - {str(new.get("task_version"))})
+    if new.get("task_version") is not None and versions and "task_version" not in old:
+        diff.append(f"task_version: {', '.join(versions)} in the rows, {new['task_version']!r} now")
+    return diff
+
+
 def check_manifest(run_dir: Path, manifest: dict) -> None:
+    """:class:`ResumeMismatch` listing every difference between ``run_dir``'s run and ``manifest``."""
     path = Path(run_dir) / MANIFEST
     if not path.exists():
         return
@@ -95,39 +189,61 @@ def check_manifest(run_dir: Path, manifest: dict) -> None:
         old = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ResumeMismatch(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
-    diff = [f"{k}: {old.get(k)!r} there, {manifest.get(k)!r} now" for k in RESUME_KEYS if old.get(k) != manifest.get(k)]
+    diff = manifest_diff(old, manifest, R.all_rows(run_dir))
     if diff:
         raise ResumeMismatch(f"refusing to resume {run_dir}: it holds a different run ({'; '.join(diff)}); "
-                             f"use another --out or drop --resume to start afresh")
+                             f"use another --out, or --overwrite to move it aside and start afresh")
 
 
-def done_keys(run_dir: Path) -> set:
-    return {R.row_key(r) for r in R.all_rows(run_dir)}
+def _update_plan(run_dir: Path, manifest: dict) -> None:
+    """After a resume with a larger plan: run.json records the new plan (and the new fields it lacked)."""
+    path = Path(run_dir) / MANIFEST
+    old = json.loads(path.read_text())
+    new = dict(old)
+    for k in ("plan", "seeds", *RESUME_KEYS_IF_RECORDED):
+        new.setdefault(k, manifest.get(k))
+    new["plan"], new["seeds"] = manifest["plan"], manifest["seeds"]
+    if new != old:
+        R.write_text_atomic(path, json.dumps(new, indent=2) + "\n")
 
 
-def todo(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None) -> list[Episode]:
-    """Planned episodes of this process that still need a row (read-only)."""
+# ---------------------------------------------------------------------------- what to run
+def latest_rows(run_dir: Path) -> dict:
+    """``{key: newest row}`` of ``run_dir`` (read-only)."""
+    return {R.row_key(r): r for r in R.all_rows(run_dir)}
+
+
+def todo(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None, retry_errors: int = 0) -> list[Episode]:
+    """Planned episodes of this process that still need a row (read-only); with ``retry_errors``,
+    also those whose row is an error."""
     eps = select_shard(spec.episodes, *shard) if shard else list(spec.episodes)
     if not resume:
         return eps
-    done = done_keys(spec.run_dir)
-    return [e for e in eps if e.key() not in done]
+    latest = latest_rows(spec.run_dir)
+    return [e for e in eps if e.key() not in latest
+            or (retry_errors > 0 and latest[e.key()].get("status") != "ok")]
 
 
-def start_fresh(run_dir: Path) -> int:
-    """Keep old rows in ``episodes.prev.jsonl``, remove rows, shards and derived outputs; returns #rows kept."""
-    run_dir = Path(run_dir)
-    old = R.all_rows(run_dir) if run_dir.exists() else []
-    if old:
-        R.write_rows(run_dir / "episodes.prev.jsonl", old)
-    for p in [run_dir / R.ROWS_FILE, *R.shard_files(run_dir), *(run_dir / d for d in DERIVED)]:
-        if p.exists():
-            p.unlink()
-    return len(old)
+def move_aside(run_dir: Path) -> Path | None:
+    """Move everything in ``run_dir`` (but ``previous/``) to ``run_dir/previous/<UTC time>/``."""
+    d = Path(run_dir)
+    items = [p for p in d.iterdir() if p.name != PREVIOUS] if d.is_dir() else []
+    if not items:
+        return None
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    dest, i = d / PREVIOUS / stamp, 1
+    while dest.exists():
+        i += 1
+        dest = d / PREVIOUS / f"{stamp}-{i}"
+    dest.mkdir(parents=True)
+    for p in items:
+        os.rename(p, dest / p.name)
+    return dest
 
 
-def prepare(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None) -> Path:
-    """Side effects before running: manifest, fresh start or resume repair. Returns the rows file."""
+def prepare(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None, overwrite: bool = False) -> Path:
+    """Side effects before running: manifest, fresh start (moving an earlier run aside with
+    ``overwrite``) or resume repair. Returns the rows file."""
     d = Path(spec.run_dir)
     d.mkdir(parents=True, exist_ok=True)
     man = spec.manifest()
@@ -139,25 +255,52 @@ def prepare(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None
         R.read_rows(target, repair=True)
         if not (d / MANIFEST).exists():
             R.write_text_atomic(d / MANIFEST, json.dumps(man, indent=2) + "\n")
-    else:
-        if shard:
-            if target.exists():
-                target.replace(target.with_name(target.name.replace(".jsonl", ".prev.jsonl")))
         else:
-            kept = start_fresh(d)
-            if kept:
-                print(f"note: {kept} earlier row(s) of {d} moved to {d / 'episodes.prev.jsonl'}", file=sys.stderr)
+            _update_plan(d, man)
+        return target
+    check_fresh(spec, overwrite=overwrite, shard=shard)
+    if overwrite and earlier_run(d, shard):
+        print(f"note: --overwrite: the earlier run in {d} moved to {move_aside(d)}", file=sys.stderr)
+    if not _other_shards(d, shard):      # beside other shards, run.json is already this run's
         R.write_text_atomic(d / MANIFEST, json.dumps(man, indent=2) + "\n")
     return target
 
 
-def run_spec(spec: RunSpec, policy, env, episodes: list[Episode], rows_file: Path, *, progress: bool) -> list[dict]:
-    """Run ``episodes`` with a built policy/env, appending each row to ``rows_file``."""
+def _earlier_errors(row: dict) -> list[dict]:
+    """The errors of ``row`` and of the attempts before it, without tracebacks."""
+    err = row.get("error") or {}
+    return [*row.get("earlier_errors", []),
+            {**{k: err.get(k) for k in ("where", "step", "type", "message")}, "wall_s": row.get("wall_s")}]
+
+
+def run_spec(spec: RunSpec, policy, env, episodes: list[Episode], rows_file: Path, *, progress: bool,
+             retry_errors: int = 0) -> list[dict]:
+    """Run ``episodes`` with a built policy/env, appending each row to ``rows_file``. An episode whose
+    row was an error is run up to ``retry_errors`` times, until it gives an ``ok`` row."""
     from .runner import run_episodes
 
-    return run_episodes(env, policy, episodes, workflow=spec.workflow, prompting=spec.prompting,
-                        meta=spec.row_meta(), progress=progress, on_row=lambda r: R.append_row(rows_file, r),
-                        desc=f"{spec.task}/{spec.policy}", max_steps=spec.max_episode_steps)
+    earlier = {k: r for k, r in latest_rows(spec.run_dir).items() if r.get("status") != "ok"} if retry_errors else {}
+    latest: dict = {}
+
+    def record(row: dict) -> None:
+        old = earlier.get(R.row_key(row))
+        if old is not None:
+            row["earlier_errors"] = _earlier_errors(old)
+        R.append_row(rows_file, row)
+        latest[R.row_key(row)] = row
+
+    pending = list(episodes)
+    for _ in range(max(retry_errors, 1)):
+        run_episodes(env, policy, pending, workflow=spec.workflow, prompting=spec.prompting, meta=spec.row_meta(),
+                     progress=progress, on_row=record, desc=f"{spec.task}/{spec.policy}",
+                     max_steps=spec.max_episode_steps)
+        pending = [e for e in pending if e.key() in earlier and latest[e.key()].get("status") != "ok"]
+        if not pending:
+            break
+        earlier.update({e.key(): latest[e.key()] for e in pending})
+    if earlier and Path(rows_file).name == R.ROWS_FILE:
+        R.merge_dir(spec.run_dir)        # one row per key again (the retries' earlier errors ride along)
+    return [latest[e.key()] for e in episodes]
 
 
 def finalize(run_dir: Path, *, plots: bool = True) -> tuple[dict, str] | None:
@@ -213,7 +356,7 @@ def run_workers(child_args: list[str], n: int, run_dirs: list[Path], total: int,
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc=f"eval x{n} workers", unit="ep", dynamic_ncols=True)
-    start = {d: {R.row_key(r) for r in R.all_rows(d)} for d in run_dirs}
+    start = {d: {R.row_key(r) for r in R.all_rows(d) if r.get("status") == "ok"} for d in run_dirs}
     try:
         while True:
             alive = [p for p, _, _ in procs if p.poll() is None]
