@@ -21,6 +21,11 @@ A window is one control step ``t`` in ``0..T-1`` of one trajectory (the paper's 
 on two CPU cores is what keeps the data side off the training profile. Trajectories without labels
 get stage -1 and zero activity/process; ``has_labels`` says which.
 
+Each file names its env: the ``.h5`` root attribute ``env_id`` (written by the demos CLI), else
+``env_info.env_id`` of the ``.json`` beside it (:attr:`DemoFile.env_id`; a file whose two disagree
+is refused). A missing file, a directory, a file that is not readable HDF5 (empty, truncated) or
+lacks ``obs``/``actions`` raises ``FileNotFoundError``/``ValueError`` naming the file.
+
 :func:`write_synthetic_demos` writes small files in the same format (tests, benchmarks).
 """
 
@@ -42,12 +47,37 @@ def _traj_keys(f: h5py.File) -> list[str]:
     return sorted(keys, key=lambda k: int(k.split("_", 1)[1]) if k.split("_", 1)[1].isdigit() else k)
 
 
+def _bare(env_id: str) -> str:
+    return env_id.split(":", 1)[-1]
+
+
 @dataclass
 class DemoFile:
     path: Path
     sha256: str
     trajectories: list[str]
     meta: dict[str, Any]
+    h5_env_id: str | None = None
+
+    @property
+    def env_id(self) -> str | None:
+        """The env the file was recorded on: its h5 attribute, else its JSON sidecar's (None: unknown)."""
+        return self.h5_env_id or self.meta.get("env_info", {}).get("env_id")
+
+
+def _attr(f: h5py.File, name: str) -> str | None:
+    v = f.attrs.get(name)
+    return v.decode() if isinstance(v, bytes) else (str(v) if v is not None else None)
+
+
+def _sidecar(p: Path) -> dict[str, Any]:
+    meta_path = p.with_suffix(".json")
+    if not meta_path.is_file():
+        return {}
+    try:
+        return json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"demo sidecar {meta_path}: not valid JSON ({exc})") from None
 
 
 class DemoDataset:
@@ -70,20 +100,36 @@ class DemoDataset:
         self.traj_names: list[str] = []
         for p in paths:
             p = Path(p)
+            if p.is_dir():
+                raise ValueError(f"demo file {p} is a directory, not a .h5 demo file")
             if not p.is_file():
                 raise FileNotFoundError(f"demo file {p} does not exist")
-            meta_path = p.with_suffix(".json")
-            meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+            meta = _sidecar(p)
             used = []
-            with h5py.File(p, "r") as f:
+            try:
+                f = h5py.File(p, "r")
+            except OSError as exc:
+                raise ValueError(f"demo file {p} is not a readable HDF5 file (empty, truncated or another "
+                                 f"format: {exc})") from None
+            with f:
+                h5_env = _attr(f, "env_id")
+                side_env = meta.get("env_info", {}).get("env_id")
+                if h5_env and side_env and _bare(h5_env) != _bare(side_env):
+                    raise ValueError(f"demo file {p} names env {h5_env}, its sidecar {p.with_suffix('.json')} "
+                                     f"names {side_env}")
                 for key in _traj_keys(f):
                     if max_trajectories and len(lengths) >= max_trajectories:
                         break
                     g = f[key]
                     if not isinstance(g.get("obs"), h5py.Dataset):
                         raise ValueError(f"{p}:{key}: obs must be one flat array (record with obs_mode='state')")
-                    o = np.asarray(g["obs"][()], dtype=np.float32)
-                    a = np.asarray(g["actions"][()], dtype=np.float32)
+                    if not isinstance(g.get("actions"), h5py.Dataset):
+                        raise ValueError(f"{p}:{key}: no actions dataset")
+                    try:
+                        o = np.asarray(g["obs"][()], dtype=np.float32)
+                        a = np.asarray(g["actions"][()], dtype=np.float32)
+                    except OSError as exc:
+                        raise ValueError(f"{p}:{key}: cannot read the data (truncated file? {exc})") from None
                     if o.ndim != 2 or a.ndim != 2 or len(o) != len(a) + 1 or len(a) < 1:
                         raise ValueError(f"{p}:{key}: need obs (T+1, D) and actions (T, A) with T >= 1, got "
                                          f"{o.shape} and {a.shape}")
@@ -101,7 +147,7 @@ class DemoDataset:
                     lengths.append(len(a)), has_labels.append(labelled)
                     used.append(key)
                     self.traj_names.append(f"{p.name}:{key}")
-            self.files.append(DemoFile(p, sha256_file(p), used, meta))
+            self.files.append(DemoFile(p, sha256_file(p), used, meta, h5_env))
         if not lengths:
             raise ValueError(f"no trajectories in {', '.join(str(p) for p in paths)}")
         for name, arrs in (("obs", obs), ("actions", act), ("activity", activity), ("process", process)):
@@ -147,9 +193,9 @@ class DemoDataset:
 
     @property
     def meta(self) -> dict[str, Any]:
-        """env id, task version and stage names from the first file's JSON (``None`` where absent)."""
+        """env id (:attr:`DemoFile.env_id`), task version and stage names of the first file (``None`` where absent)."""
         m = self.files[0].meta
-        return dict(env_id=m.get("env_info", {}).get("env_id"), task_version=m.get("task_version"),
+        return dict(env_id=self.files[0].env_id, task_version=m.get("task_version"),
                     stage_names=m.get("stage_names"), process_signals=m.get("process_signals"))
 
     def data_record(self) -> dict[str, Any]:
@@ -204,9 +250,10 @@ class DemoDataset:
 
 
 def write_synthetic_demos(path: Path | str, lengths: Sequence[int] = (5, 7), obs_dim: int = 4, action_dim: int = 3,
-                          num_stages: int = 2, env_id: str = "srdp_bench.tasks:CoatingPolishing-v1",
+                          num_stages: int = 2, env_id: str | None = "srdp_bench.tasks:CoatingPolishing-v1",
                           task_version: str = "synthetic-0", seed: int = 0, pattern: str = "index") -> Path:
-    """Write ``path`` (.h5) + its .json in the demos CLI's format, with values one can predict.
+    """Write ``path`` (.h5) + its .json in the demos CLI's format, with values one can predict
+    (``env_id=None``: a file that names no env).
 
     ``pattern="index"``: obs[t] = 1000 j + t in every column (+ 0.1 * column), actions[t] = 1000 j + t + 0.5
     (+ 0.1 * column), stage = t * num_stages // (T+1), process = [t, -t, ...]; ``"smooth"``: a noisy
@@ -217,6 +264,9 @@ def write_synthetic_demos(path: Path | str, lengths: Sequence[int] = (5, 7), obs
     rng = np.random.default_rng(seed)
     episodes = []
     with h5py.File(path, "w") as f:
+        if env_id is not None:
+            f.attrs["env_id"] = env_id
+            f.attrs["task_version"] = task_version
         for j, T in enumerate(lengths):
             g = f.create_group(f"traj_{j}")
             cols_o, cols_a = 0.1 * np.arange(obs_dim), 0.1 * np.arange(action_dim)

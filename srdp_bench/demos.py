@@ -11,7 +11,9 @@ actions, env_states, success, fail per ``traj_<k>``) and adds to every trajector
 
 The JSON's ``env_info.env_id`` is module-qualified (``srdp_bench.tasks:CoatingPolishing-v1``) so
 ``python -m mani_skill.trajectory.replay_trajectory --traj-path DIR/<task>_expert.h5 --use-env-states``
-finds the env. Episode seeds are ``seed, seed+1, ...``; by default only successful episodes are
+finds the env. The ``.h5`` carries the same id and the task version as root attributes
+(``env_id``, ``task_version``), so the file names its task without the JSON beside it (training
+refuses a demo file whose task it cannot establish). Episode seeds are ``seed, seed+1, ...``; by default only successful episodes are
 kept, until ``n`` are saved (at most ``max_attempts`` episodes). The same seed gives the same files.
 Both files appear only when the run finishes (written under a temporary name, then renamed).
 """
@@ -31,6 +33,7 @@ import torch
 import tyro
 from tqdm import tqdm
 
+from srdp_bench.atomic_io import FolderError, check_writable_folder
 from srdp_bench.tasks import TASK_ENV_IDS, make_expert
 
 PROCESS_SIGNALS = ("force", "feed", "spindle_rpm", "support_force", "vibration")
@@ -164,13 +167,25 @@ def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: 
     env_id = meta["env_info"]["env_id"]
     if ":" not in env_id:
         meta["env_info"]["env_id"] = f"{ENV_MODULE}:{env_id}"
+    with h5py.File(h5_path, "a") as f:
+        f.attrs["env_id"] = meta["env_info"]["env_id"]
+        f.attrs["task_version"] = task_version
     meta.update(stage_names=stage_names, process_signals=dict(zip(PROCESS_SIGNALS, PROCESS_UNITS)),
                 task_version=task_version, labels_aligned_with="obs")
     json_path.write_text(json.dumps(meta, indent=2) + "\n")
 
 
 def main(cfg: DemoConfig) -> int:
-    path = record(cfg)
+    try:
+        check_writable_folder(cfg.out, "--out")
+    except FolderError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        path = record(cfg)
+    except OSError as exc:
+        print(f"error: --out {cfg.out}: cannot write the demonstrations there ({exc.strerror or exc})", file=sys.stderr)
+        return 2
     print(f"wrote {path} and {path.with_suffix('.json')}")
     return 0
 

@@ -2,7 +2,9 @@
 
 ``--policy`` picks the registered trainer (``dp``, ...); the remaining options are that trainer's
 config class (:class:`srdp_bench.training.TrainConfig` or a subclass with the method's own fields),
-parsed with tyro and validated before anything runs (bad values exit with status 2). ``--help``
+parsed with tyro and validated before anything runs. Bad values, demo files that are missing, not
+HDF5, for another task or naming none, and an ``--out`` that cannot be used exit with status 2
+and one line naming the flag or file. ``--help``
 after ``--policy NAME`` lists them. See ``docs/training.md`` and :mod:`srdp_bench.training`.
 """
 
@@ -44,8 +46,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(e.code or 0)
     try:
         train(cfg, trainer)
-    except (FileExistsError, FileNotFoundError, ValueError) as e:
+    except ValueError as e:
         print(f"srdp_bench.train: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # our own FileExistsError/FileNotFoundError, or a folder that cannot be written
+        print(f"srdp_bench.train: {f'{e.filename}: {e.strerror}' if e.filename else e}", file=sys.stderr)
         return 2
     return 0
 

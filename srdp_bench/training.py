@@ -41,7 +41,7 @@ from torch import nn
 
 from srdp_bench.dataset import DemoDataset
 from srdp_bench.diffusion.codec import ActionCodec
-from srdp_bench.atomic_io import atomic_write_bytes
+from srdp_bench.atomic_io import atomic_write_bytes, check_writable_folder
 from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
 from srdp_bench.diffusion.ema import EMA
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
@@ -336,11 +336,17 @@ class Run:
 
     # -------------------------------------------------------------- data checks
     def _check_data(self) -> None:
+        """Every demo file must name its env (h5 attribute or JSON sidecar), and it must be --task's."""
         meta = self.ds.meta
         want = self.cfg.env_id
-        if meta["env_id"] is not None and bare_env_id(meta["env_id"]) != want:
-            raise ValueError(f"demos {self.ds.files[0].path} were recorded on {meta['env_id']}, "
-                             f"task {self.cfg.task!r} is {want}")
+        for f in self.ds.files:
+            if f.env_id is None:
+                raise ValueError(f"demo file {f.path}: cannot establish its task (no env_id attribute in the h5 and "
+                                 f"no {f.path.with_suffix('.json').name} beside it); record it with "
+                                 f"python -m srdp_bench.demos, or put its JSON sidecar back")
+            if bare_env_id(f.env_id) != want:
+                raise ValueError(f"demo file {f.path} was recorded on {f.env_id}, but --task {self.cfg.task} "
+                                 f"is {want}")
         now = current_task_version(self.cfg.task)
         if meta["task_version"] and now and meta["task_version"] != now and not meta["task_version"].startswith("synthetic"):
             warnings.warn(f"demos were recorded with task version {meta['task_version']}, the task file is now {now}")
@@ -511,6 +517,7 @@ def train(cfg: TrainConfig, trainer: MethodTrainer | None = None, log: Callable[
 
     out = cfg.out_dir
     last = out / "last.pt"
+    check_writable_folder(out, "--out")
     if not cfg.resume and last.exists():
         raise FileExistsError(f"{last} exists: pass --resume to continue that run, or choose another --out")
     run = Run(cfg, trainer, log)
