@@ -1,8 +1,10 @@
 """The leaderboard: validated run records recomputed from their per-episode rows.
 
     python -m srdp_bench.leaderboard add runs/expert_all [--run-id ID] [--command "python -m ..."]
+    python -m srdp_bench.leaderboard add runs/expert_again --supersedes OLD_RUN_ID   # a re-measurement
     python -m srdp_bench.leaderboard validate [PATH ...]       # default: leaderboard/
     python -m srdp_bench.leaderboard render                    # writes leaderboard/README.md
+    python -m srdp_bench.leaderboard refresh                   # recompute summaries after a metrics change
 
 Layout (``leaderboard/``):
 
@@ -19,11 +21,21 @@ them again, together with the rows' SHA-256 (of the decompressed text), the seed
 every other field that follows from the rows. ``validate`` reports, naming the file and the field:
 schema violations (missing/extra field, wrong type, bad enum value, ...), results that do not match
 the rows, a rows file whose hash differs from the record's (tampered), a record whose file name is
-not its run id, and duplicated runs (two records with one run id or with the same rows).
+not its run id, and duplicated runs (two records with one run id, with the same rows, or with the
+same *identity* on a task without one superseding the other).
+
+A record's identity on a task (:func:`identities`) is what makes two records the same measurement:
+policy, checkpoint hash, protocol (name, version, prompting), the task's seed plan and task
+version. A second record with the identity of an earlier one (a re-measurement: other wall times,
+other rows) is refused unless it names the earlier one in ``supersedes``; the rendered tables then
+show only the newer one. Records with error rows, and incomplete ones, are marked and ranked below
+every complete run without errors.
 
 ``add`` is atomic and safe to run concurrently: it takes an exclusive ``flock`` on ``runs/``,
-refuses a run id that exists or rows identical to an existing record's, writes the rows file and
-then the record, each through a temporary file linked into place (create-exclusive).
+refuses a run id that exists, rows identical to an existing record's or an identity taken by a
+record it does not supersede, writes the rows file and then the record, each through a temporary
+file linked into place (create-exclusive). ``refresh`` rewrites (atomically) the summaries of
+records whose rows give other figures under the current metrics; rows, hashes and provenance stay.
 
 Provenance comes from the run's ``run.json`` ``provenance`` (:func:`srdp_bench.provenance.collect`
 layout) where the harness recorded it; what it did not record is captured when the run is added
@@ -33,6 +45,7 @@ and listed in ``provenance.captured_at_add`` (the README marks such records).
 from __future__ import annotations
 
 import contextlib
+import copy
 import fcntl
 import gzip
 import json
@@ -166,6 +179,28 @@ def _jsonable(x):
     return json.loads(json.dumps(x, allow_nan=False))
 
 
+IDENTITY_FIELDS = "policy, checkpoint, protocol (name, version, prompting), seeds and task version"
+
+
+def identities(rec: dict, rows: list[dict]) -> dict[str, str]:
+    """``{task: identity}``: per task, the JSON of what makes two records the same measurement."""
+    out = {}
+    for t in rec["tasks"]:
+        ck = rec["provenance"]["checkpoints"].get(t)
+        out[t] = json.dumps([rec["policy"], t, ck["sha256"] if ck else None, rec["protocol"]["name"],
+                             rec["protocol"]["version"], rec["protocol"]["prompting"],
+                             seed_manifest([r for r in rows if r["task"] == t]), rec["results"][t]["task_version"]])
+    return out
+
+
+def _record_rows(runs_dir: Path, rec: dict) -> list[dict] | None:
+    """A record's rows, or None where its rows file is missing or unreadable (validate reports it)."""
+    try:
+        return parse_rows_text(gzip.decompress((runs_dir / rec["rows"]["file"]).read_bytes()), rec["rows"]["file"])
+    except (OSError, EOFError, KeyError, TypeError, LeaderboardError, UnicodeDecodeError):
+        return None
+
+
 # ----------------------------------------------------------------------------- reading a run
 def _run_dirs(path: Path) -> list[Path]:
     """``path`` itself if it is a harness run directory, else its task sub-directories that are."""
@@ -226,9 +261,10 @@ def _make_run_id(policy: str, protocol: str, tasks: list[str], created: str, sha
 
 
 def build_record(run_path: Path, *, run_id: str | None = None, command: str | None = None,
-                 allow_incomplete: bool = False, now: datetime | None = None) -> tuple[dict, bytes]:
+                 allow_incomplete: bool = False, now: datetime | None = None,
+                 supersedes: tuple[str, ...] = ()) -> tuple[dict, bytes]:
     """The record of the run in ``run_path`` (one task's run dir, or a ``--task all`` dir) and its rows text."""
-    from srdp_bench.evaluation.rows import RowsFileError, read_rows, shard_files
+    from srdp_bench.evaluation.rows import RowsFileError, dedupe, read_rows, shard_files
 
     dirs = _run_dirs(Path(run_path))
     mans, rows = [], []
@@ -236,7 +272,7 @@ def build_record(run_path: Path, *, run_id: str | None = None, command: str | No
         if shard_files(d):
             raise LeaderboardError(f"{d}: unmerged shard files; run `python -m srdp_bench.eval merge --out {d}` first")
         try:
-            r = read_rows(d / "episodes.jsonl")
+            r = dedupe(read_rows(d / "episodes.jsonl"))[0]     # a retried episode: its newest row counts
         except RowsFileError as exc:
             raise LeaderboardError(str(exc)) from None
         if not r:
@@ -319,6 +355,8 @@ def build_record(run_path: Path, *, run_id: str | None = None, command: str | No
                        "versions": vers, "command": cmd, "captured_at_add": captured},
         "rows": {"file": rid + ROWS_SUFFIX, "sha256": sha, "count": len(rows)},
     }
+    if supersedes:
+        record["supersedes"] = list(dict.fromkeys(supersedes))
     return record, text
 
 
@@ -366,19 +404,45 @@ def _record_files(runs_dir: Path) -> list[Path]:
     return sorted(p for p in runs_dir.glob("*.json") if not p.name.startswith("."))
 
 
+def _check_identity(record: dict, rows: list[dict], others: list[tuple[Path, dict]], runs: Path, where) -> None:
+    """Refuse an identity taken by a record that ``record`` does not supersede, and a ``supersedes``
+    naming no record of one of its tasks."""
+    sup = set(record.get("supersedes", []))
+    mine = identities(record, rows)
+    for rid in sorted(sup):
+        if not any(o.get("run_id") == rid and set(o.get("tasks", [])) & set(record["tasks"]) for _, o in others):
+            raise LeaderboardError(f"--supersedes {rid}: no record of that run id for {', '.join(record['tasks'])} "
+                                   f"in {runs}")
+    for p, other in others:
+        if other.get("run_id") in sup or not isinstance(other.get("tasks"), list):
+            continue
+        theirs = _record_rows(runs, other)
+        if theirs is None:
+            continue
+        try:
+            same = [t for t, i in identities(other, theirs).items() if mine.get(t) == i]
+        except (KeyError, TypeError, AttributeError):
+            continue                # a malformed record: validate reports it
+        if same:
+            raise LeaderboardError(f"{where}: run {other['run_id']!r} ({p}) already measures the same {IDENTITY_FIELDS} "
+                                   f"on {', '.join(same)}; a re-measurement must say --supersedes {other['run_id']}")
+
+
 def add(run_path: Path, root: Path | None = None, *, run_id: str | None = None, command: str | None = None,
-        allow_incomplete: bool = False, schema: Path | None = None) -> Path:
+        allow_incomplete: bool = False, schema: Path | None = None, supersedes: tuple[str, ...] = ()) -> Path:
     """Add the run in ``run_path`` to the leaderboard in ``root``; returns the record's path."""
     root = Path(root) if root is not None else default_root()
     runs = root / RUNS
     runs.mkdir(parents=True, exist_ok=True)
-    record, text = build_record(run_path, run_id=run_id, command=command, allow_incomplete=allow_incomplete)
+    record, text = build_record(run_path, run_id=run_id, command=command, allow_incomplete=allow_incomplete,
+                                supersedes=supersedes)
     problems = check_schema(record, "<new record>", schema)
     if problems:
         raise LeaderboardError("the new record does not fit the schema: " + "; ".join(map(str, problems)))
     rid = record["run_id"]
     target, rows_target = runs / f"{rid}.json", runs / record["rows"]["file"]
     with _locked(runs):
+        others = []
         for p in _record_files(runs):
             if p == target:
                 raise LeaderboardError(f"run id {rid!r} is already in the leaderboard ({p}); pick another --run-id")
@@ -391,6 +455,9 @@ def add(run_path: Path, root: Path | None = None, *, run_id: str | None = None, 
             if isinstance(other, dict) and (other.get("rows") or {}).get("sha256") == record["rows"]["sha256"]:
                 raise LeaderboardError(f"{run_path}: the same rows are already in the leaderboard as run "
                                        f"{other.get('run_id')!r} ({p})")
+            if isinstance(other, dict):
+                others.append((p, other))
+        _check_identity(record, parse_rows_text(text, str(run_path)), others, runs, run_path)
         if rows_target.exists():
             raise LeaderboardError(f"{rows_target} exists without a record (an interrupted add?); remove it first")
         hold = float(os.environ.get(HOLD_ENV) or 0)
@@ -548,6 +615,42 @@ def _check_against_rows(rec: dict, file: str, runs_dir: Path) -> list[Problem]:
     return probs
 
 
+def superseded(records: list[dict]) -> dict[str, dict[str, str]]:
+    """``{task: {run_id: superseding run_id}}``: records that a record of the same task supersedes."""
+    out: dict[str, dict[str, str]] = {}
+    for r in records:
+        for old in r.get("supersedes", []):
+            for t in r["tasks"]:
+                out.setdefault(t, {})[old] = r["run_id"]
+    return out
+
+
+def _identity_problems(valid: list[tuple[str, dict, list[dict] | None]]) -> list[Problem]:
+    """Unknown ``supersedes`` ids, and two records with one identity on a task, neither superseded."""
+    probs = []
+    ids = {rec["run_id"] for _, rec, _ in valid}
+    gone = superseded([rec for _, rec, _ in valid])
+    seen: dict[tuple[str, str], str] = {}
+    for name, rec, rows in valid:
+        for old in rec.get("supersedes", []):
+            if old not in ids:
+                probs.append(Problem(name, "supersedes", f"names run {old!r}, which is not in the leaderboard"))
+        try:
+            mine = identities(rec, rows) if rows is not None else {}
+        except (KeyError, TypeError):
+            continue                    # results that do not match the tasks: reported by the row checks
+        for t, ident in mine.items():
+            if rec["run_id"] in gone.get(t, {}):
+                continue
+            if (t, ident) in seen:
+                probs.append(Problem(name, "-", f"duplicated run: the same {IDENTITY_FIELDS} on {t} as "
+                                                f"{seen[(t, ident)]}; a re-measurement must supersede it "
+                                                f"(add --supersedes)"))
+            else:
+                seen[(t, ident)] = name
+    return probs
+
+
 def _planned_current(rec: dict) -> set | None:
     """Planned keys under the shipped protocol file, when its version is the record's (else unknown)."""
     from srdp_bench.evaluation.protocol import ProtocolError, load_protocol
@@ -581,6 +684,7 @@ def validate(paths: list[Path] | None = None, *, schema: Path | None = None) -> 
     probs: list[Problem] = []
     by_id: dict[str, str] = {}
     by_sha: dict[str, str] = {}
+    valid: list[tuple[str, dict, list[dict] | None]] = []
     for f in files:
         name = str(f)
         try:
@@ -597,16 +701,22 @@ def validate(paths: list[Path] | None = None, *, schema: Path | None = None) -> 
             continue
         if Path(f).name != rec["run_id"] + ".json":
             probs.append(Problem(name, "run_id", f"{rec['run_id']!r} but the file is {Path(f).name} (must be <run_id>.json)"))
+        dup = False
         if rec["run_id"] in by_id:
             probs.append(Problem(name, "run_id", f"duplicated run: run id {rec['run_id']!r} is also {by_id[rec['run_id']]}"))
+            dup = True
         else:
             by_id[rec["run_id"]] = name
         sha = rec["rows"]["sha256"]
         if sha in by_sha:
             probs.append(Problem(name, "rows.sha256", f"duplicated run: the same rows as {by_sha[sha]}"))
+            dup = True
         else:
             by_sha[sha] = name
         probs += _check_against_rows(rec, name, Path(f).parent)
+        if not dup:                     # reported already
+            valid.append((name, rec, _record_rows(Path(f).parent, rec)))
+    probs += _identity_problems(valid)
     for d in dirs:
         ids = {Path(f).stem for f in files if Path(f).parent == d}
         for g in sorted(d.glob("*" + ROWS_SUFFIX)):
@@ -625,18 +735,22 @@ def _pct(x) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
 
+def _err(r: dict) -> str:
+    return f" ({r['errors']} err)" if r.get("errors") else ""
+
+
 def _rate_cell(r: dict | None) -> str:
     if not r or r.get("mean") is None:
         return "–"
     std = f" ± {_pct(r['std'])}" if r.get("std") is not None else ""
     ci = f" [{_pct(r['ci95'][0])}, {_pct(r['ci95'][1])}]" if r.get("ci95") else ""
-    return f"{_pct(r['mean'])}{std}{ci}"
+    return f"{_pct(r['mean'])}{std}{ci}{_err(r)}"
 
 
 def _short(r: dict | None) -> str:
     if not r or r.get("mean") is None:
         return "–"
-    return _pct(r["mean"]) + (f" ± {_pct(r['std'])}" if r.get("std") is not None else "")
+    return _pct(r["mean"]) + (f" ± {_pct(r['std'])}" if r.get("std") is not None else "") + _err(r)
 
 
 def _commit(rec: dict) -> str:
@@ -645,10 +759,15 @@ def _commit(rec: dict) -> str:
     return f"`{c}`" + ("+dirty" if g["dirty"] else "") + (" †" if "git" in rec["provenance"]["captured_at_add"] else "")
 
 
+def _flawed(rec: dict, task: str) -> bool:
+    """Error rows on ``task``, or not the complete protocol: ranked below every run without either."""
+    return bool(rec["results"][task]["summary"]["errors"]) or not rec["protocol"]["complete"]
+
+
 def _sort_key(rec: dict, task: str):
     a = rec["results"][task]["summary"]["average"]
     s, t = a["success"]["mean"], a["transition"]["mean"]
-    return (-(s if s is not None else -1), -(t if t is not None else -1), rec["run_id"])
+    return (_flawed(rec, task), -(s if s is not None else -1), -(t if t is not None else -1), rec["run_id"])
 
 
 def _task_tables(task: str, recs: list[dict], title: str) -> list[str]:
@@ -663,7 +782,7 @@ def _task_tables(task: str, recs: list[dict], title: str) -> list[str]:
         proto = f"{r['protocol']['name']} ({r['protocol']['version']})" + ("" if r["protocol"]["complete"] else " ‡")
         if not r["protocol"]["prompting"]:
             proto += ", no prompting"
-        eps = f"{s['episodes']}" + (f" ({s['errors']} errors)" if s["errors"] else "")
+        eps = f"{s['episodes']}" + (f" ({s['errors']} errors §)" if s["errors"] else "")
         lines.append(f"| {i} | {r['policy']} | {_rate_cell(s['average']['success'])} | "
                      f"{_rate_cell(s['average']['transition'])} | {wf['k']}/{wf['n']} | {au['k']}/{au['n']} | "
                      f"{eps} | {proto} | "
@@ -688,6 +807,7 @@ def _task_tables(task: str, recs: list[dict], title: str) -> list[str]:
 
 
 def _provenance_table(records: list[dict]) -> list[str]:
+    gone = {old: new for by_task in superseded(records).values() for old, new in by_task.items()}
     lines = ["## Runs", "",
              "| run | policy | tasks | command | checkpoints (SHA-256) | hardware | python / torch / mani-skill / sapien "
              "| seed manifest (SHA-256) |", "|---|---|---|---|---|---|---|---|"]
@@ -699,7 +819,8 @@ def _provenance_table(records: list[dict]) -> list[str]:
         v = p["versions"]
         cmd = f"`{p['command']}`" if p["command"] else "not recorded"
         mark = " †" if set(p["captured_at_add"]) & {"command", "hardware", "versions", "checkpoints"} else ""
-        lines.append(f"| {r['run_id']} | {r['policy']} | {', '.join(r['tasks'])} | {cmd} | {ck} | "
+        rid = r["run_id"] + (f" (superseded by {gone[r['run_id']]})" if r["run_id"] in gone else "")
+        lines.append(f"| {rid} | {r['policy']} | {', '.join(r['tasks'])} | {cmd} | {ck} | "
                      f"{hw['cpu']}, {hw['cores']} cores{', ' + hw['gpu'] if hw['gpu'] else ''}{mark} | "
                      f"{v['python']} / {v['torch']} / {v['mani_skill']} / {v['sapien']} | "
                      f"`{p['seed_manifest_sha256'][:12]}` |")
@@ -717,14 +838,18 @@ def render_markdown(records: list[dict]) -> str:
            "[`docs/leaderboard.md`](../docs/leaderboard.md); harness and metrics: [`docs/evaluation.md`](../docs/evaluation.md).",
            "",
            "Rows are sorted by average subtask success, then average transition success (the paper's Average",
-           "columns: mean over stages of the per-stage rate, each the mean over groups). Cells: mean ± std over",
-           "groups [Wilson 95% interval over all stage-episodes]. *all subtasks*: episodes with every subtask",
-           "successful; *autonomous*: every subtask and transition successful without a prompt.",
+           "columns: mean over stages of the per-stage rate, each the mean over groups); runs with error rows or",
+           "not the complete protocol come after every complete run without errors. Cells: mean ± std over",
+           "groups [95% interval with the episode as the unit]; `(E err)`: E error rows among the episodes, each",
+           "counted as a failure of every stage it did not finish. *all subtasks*: episodes with every subtask",
+           "successful; *autonomous*: every subtask and transition successful without a prompt. A record that",
+           "another supersedes (a re-measurement) is left out of the tables and listed under Runs.",
            ""]
     if not records:
         out += ["No runs yet: `python -m srdp_bench.leaderboard add RUN_DIR`.", ""]
+    gone = superseded(records)
     for t in tasks:
-        recs = [r for r in records if t in r["tasks"]]
+        recs = [r for r in records if t in r["tasks"] and r["run_id"] not in gone.get(t, {})]
         comp = [r for r in recs if r["protocol"]["kind"] == "comparison"]
         abl = [r for r in recs if r["protocol"]["kind"] == "ablation"]
         env = (comp or abl)[0]["results"][t]["env_id"]
@@ -744,6 +869,9 @@ def render_markdown(records: list[dict]) -> str:
                      "added, not necessarily the ones it ran with.")
     if any(not r["protocol"]["complete"] for r in records):
         marks.append("‡ Not the complete protocol (a `--quick`, `--seeds` or unfinished run).")
+    if any(res["summary"]["errors"] for r in records for res in r["results"].values()):
+        marks.append("§ Some episodes ended in an error (the policy or env raised): each counts as a failure of "
+                     "every stage it did not finish, and the run ranks below every complete run without errors.")
     if marks:
         out += ["---", "", *[m + "  " for m in marks[:-1]], marks[-1], ""]
     return "\n".join(out)
@@ -761,6 +889,36 @@ def render(root: Path | None = None, *, schema: Path | None = None) -> Path:
     return path
 
 
+def refresh(root: Path | None = None) -> list[str]:
+    """Recompute every record's summaries from its rows with the current metrics and rewrite
+    (atomically) the records whose summaries changed; rows, hashes and provenance stay. Returns the
+    run ids rewritten. Refuses (before writing anything) a record whose rows do not match its hash."""
+    from srdp_bench.atomic_io import atomic_write_text
+
+    runs = (Path(root) if root is not None else default_root()) / RUNS
+    if not runs.is_dir():
+        raise LeaderboardError(f"{runs}: no such folder")
+    updates = []
+    with _locked(runs):
+        for p in _record_files(runs):
+            try:
+                rec = json.loads(p.read_text())
+                text = gzip.decompress((runs / rec["rows"]["file"]).read_bytes())
+            except (OSError, EOFError, KeyError, TypeError, json.JSONDecodeError) as exc:
+                raise LeaderboardError(f"{p}: cannot read the record or its rows ({exc})") from None
+            if PV.sha256_bytes(text) != rec["rows"]["sha256"]:
+                raise LeaderboardError(f"{p}: its rows do not match rows.sha256 (tampered?); not refreshing")
+            der = derive(parse_rows_text(text, rec["rows"]["file"]), str(p))
+            new = copy.deepcopy(rec)
+            for t, res in new["results"].items():
+                res["summary"] = der["results"][t]["summary"]
+            if new != rec:
+                updates.append((p, new))
+        for p, new in updates:
+            atomic_write_text(p, record_json(new))
+    return [new["run_id"] for _, new in updates]
+
+
 # ----------------------------------------------------------------------------- CLI
 @dataclass
 class AddCmd:
@@ -774,6 +932,8 @@ class AddCmd:
     """the run's command line, for runs whose run.json did not record it"""
     allow_incomplete: bool = False
     """accept rows that are not the complete protocol (marked in the README)"""
+    supersedes: tuple[str, ...] = ()
+    """run ids this run replaces in the tables (a re-measurement of the same policy, checkpoint, protocol, seeds)"""
     root: Optional[Path] = None
     """leaderboard directory (default: leaderboard/ of this checkout)"""
 
@@ -789,6 +949,14 @@ class ValidateCmd:
 
 
 @dataclass
+class RefreshCmd:
+    """Recompute every record's summaries from its rows with the current metrics (after a metrics change)."""
+
+    root: Optional[Path] = None
+    """leaderboard directory (default: leaderboard/ of this checkout)"""
+
+
+@dataclass
 class RenderCmd:
     """Validate, then write README.md (per task: comparison and ablation tables)."""
 
@@ -798,12 +966,13 @@ class RenderCmd:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    cmd = tyro.extras.subcommand_cli_from_dict({"add": AddCmd, "validate": ValidateCmd, "render": RenderCmd},
+    cmd = tyro.extras.subcommand_cli_from_dict({"add": AddCmd, "validate": ValidateCmd, "render": RenderCmd,
+                                                "refresh": RefreshCmd},
                                                args=argv, prog="python -m srdp_bench.leaderboard")
     try:
         if isinstance(cmd, AddCmd):
             path = add(cmd.run_dir, cmd.root, run_id=cmd.run_id, command=cmd.command,
-                       allow_incomplete=cmd.allow_incomplete)
+                       allow_incomplete=cmd.allow_incomplete, supersedes=cmd.supersedes)
             print(f"added {path} (rows: {path.with_name(path.stem + ROWS_SUFFIX)}); "
                   f"now: python -m srdp_bench.leaderboard render")
             return 0
@@ -813,12 +982,17 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"error: {p}", file=sys.stderr)
             print(f"{n} record(s) checked, {len(probs)} problem(s)", file=sys.stderr if probs else sys.stdout)
             return 1 if probs else 0
+        if isinstance(cmd, RefreshCmd):
+            ids = refresh(cmd.root)
+            print(f"refreshed {len(ids)} record(s)" + (": " + ", ".join(ids) if ids else "")
+                  + ("; now: python -m srdp_bench.leaderboard render" if ids else ""))
+            return 0
         path = render(cmd.root)
         print(f"wrote {path}")
         return 0
     except LeaderboardError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2 if isinstance(cmd, AddCmd) else 1
+        return 2 if isinstance(cmd, (AddCmd, RefreshCmd)) else 1
 
 
 if __name__ == "__main__":

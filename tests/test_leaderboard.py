@@ -213,8 +213,9 @@ def test_render_sorts_by_success_then_transition_and_separates_ablation(tmp_path
     assert comp.index("| strong |") < comp.index("| weak |")
     abl = text.split("### Ablation (simplified workflows)")[1]
     assert "strong-no-x" in abl and "strong-no-x" not in comp
-    # Wilson interval over all stage-episodes, with mean ± std over groups: strong = 12/12
-    assert "| 1 | strong | 100.0 ± 0.0 [75.8, 100.0] |" in comp
+    # mean ± std over groups [episode-level interval]: strong = 12/12 stage outcomes of 4 episodes, all alike,
+    # so the interval is the Wilson interval of 4/4 episodes (not the [75.8, 100] of 12 independent outcomes)
+    assert "| 1 | strong | 100.0 ± 0.0 [51.0, 100.0] |" in comp
     assert "[abl](runs/abl.json)" in abl and "2026-01-02" in comp
 
 
