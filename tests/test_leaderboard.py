@@ -340,3 +340,26 @@ def test_concurrent_adds_keep_both_runs_and_refuse_a_racing_duplicate(tmp_path, 
     assert len(records) == 2 and "run-b.json" in records
     assert not [p for p in (lb / "runs").iterdir() if p.name.startswith(".")]     # no temp files left
     assert problems([lb]) == []
+
+
+def test_refresh_recomputes_summaries_from_the_rows_and_nothing_else(tmp_path, lb):
+    path, rec = added(tmp_path, lb, fails=1)
+    gz = lb / "runs" / "r1.rows.jsonl.gz"
+    rows_before = gz.read_bytes()
+    stale = copy.deepcopy(rec)                  # as a record made under older metrics
+    s = stale["results"]["alpha"]["summary"]
+    s["average"]["success"]["ci95"] = [0.5, 0.9]
+    for r in s["success"].values():
+        del r["errors"]
+    path.write_text(LB.record_json(stale))
+    assert problems([lb])
+    assert LB.main(["refresh", "--root", str(lb)]) == 0
+    assert json.loads(path.read_text()) == rec and gz.read_bytes() == rows_before
+    assert problems([lb]) == [] and LB.refresh(lb) == []
+    rows = [json.loads(x) for x in gzip.decompress(rows_before).splitlines()]
+    rows[0]["wall_s"] = 99.0
+    gz.write_bytes(gzip.compress(LB.rows_text(rows)))            # tampered: refresh refuses, writes nothing
+    before = path.read_bytes()
+    with pytest.raises(LB.LeaderboardError, match="tampered"):
+        LB.refresh(lb)
+    assert path.read_bytes() == before
