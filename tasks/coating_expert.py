@@ -226,7 +226,12 @@ class CoatingExpert(ScriptedExpert):
         elif step == "traverse":
             v = self._feed(plan, st)
             plan.travelled += v * self.dt
-            plan.path_phase = self._nearest_phase(i, region, offset)
+            # follow the tool, but never fall back or stall: a target offset (a policy's chunk error)
+            # at a corner can make the nearest curve point stand still while the disc presses on
+            near = self._nearest_phase(i, region, offset)
+            ahead = ((near - plan.path_phase) * s.directions[k] + 0.5) % 1.0 - 0.5
+            min_step = 0.5 * v * self.dt / perim
+            plan.path_phase = near if ahead >= min_step else (plan.path_phase + s.directions[k] * min_step) % 1.0
             look = plan.path_phase + s.directions[k] * 0.006 / perim
             p, n = self._region_point(i, region, look, offset, 0.0)
             a[SL_P_RIGHT] = p

@@ -17,7 +17,14 @@ Action: flat Box (18,), layout and controller in ``tasks/process_controller.py``
     right target is the disc-face point; in process mode the head is pressed past it to reach F.
 Observation (state modes): both arms' qpos/qvel, both TCP poses (world, [p, q wxyz]), the measured
 normal contact force f_t (N), the tool mode m_t = [spindle rpm / 1000, gripper opening (m),
-vacuum on], and the poses of the cabin and the vacuum. No stage label and no roughness.
+vacuum on], what a real cell senses besides (``support_force``, ``surface_finish``; see
+``PolishingTaskEnv._get_obs_extra``), and the poses of the cabin and the vacuum. No stage label
+and no roughness.
+Precision: the gripper arm presses the pad in joint-impedance mode (``[press]``) and the spindle
+head is an active contact flange in process mode (``tool.flange_*``), so the press force and the
+polishing force move by about a newton per millimetre of target error, as on a torque-controlled
+cell with a constant-force actuator (``python -m srdp_bench.tolerance`` measures what each stage
+tolerates).
 Info: true stage and per-stage results (``stage``, ``stage_done``, ``stage_success``,
 ``stage_category``, ``stage_flags``, ``stage_signals``, ``transition_done``, ``transition_success``,
 ``prompted``), the process signals of the step (``force``, ``feed``, ``spindle_rpm``,

@@ -87,6 +87,9 @@ class ScriptedExpert:
             plan.phase, plan.pause_left = self._entry_phase(i, stage), 0.0
             if float(self.env.support_force[i]) < 1.0:   # not pressing the pad: seek it from the hover
                 plan.left_z_offset, plan.support_filt = PAD_HOVER, 0.0
+            elif self.env.cfg.stages[stage].kind in ("polish", "chamfer"):   # entry state: pad pressed
+                plan.left_z_offset = -self.env.cfg["press"]["entry_depth"]
+                plan.support_filt = float(self.env.support_force[i])
 
     def _entry_phase(self, i: int, stage: int) -> str:
         """Hook: the first phase of stage ``stage`` (set any plan fields that phase needs)."""

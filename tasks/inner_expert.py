@@ -29,7 +29,7 @@ LIFT = 0.03                # m the section is lifted during transport
 LOAD_COMP = 0.005          # m: the right target leads the left one (head spring under the lug's load)
 PLACE_SPEED = 0.02         # m/s for the final lowering
 CHAMFER_MARGIN = 0.007     # m: disc path ends this far inside each edge's cell span
-CHAMFER_END_DWELL = 0.4    # s the disc stays at each edge end before lifting (takes the burr off there)
+CHAMFER_END_DWELL = 0.2    # s the disc stays at each edge end before lifting (takes the burr off there)
 BEVEL_APPROACH = 0.03      # m off the bevel before descending
 BEVEL_DOWNSLOPE = 0.003   # m: disc centre below the bevel centre line (its back rim clears the rim top)
 TRANSFER_HEIGHT = 0.07     # m above the rim where the spindle turns between chamfer edges
@@ -88,6 +88,7 @@ class _Plan(PlanBase):
     edge_count: int = 0
     edge_t: float = 0.0
     line: int = 0
+    on_line: bool = False
     line_x: float = 0.0
     stage_force: float = 0.0
     extra: dict = field(default_factory=dict)
@@ -386,7 +387,9 @@ class InnerExpert(ScriptedExpert):
         elif step == "traverse":
             v = self._feed(plan, st, s.chamfer_force)
             local = self._fix_R[i].T @ (right - self._fix_p[i])
-            plan.edge_t = float(((local - geom.centers[edge]) * geom.directions[edge]).sum())
+            # the tool's progress along the edge, never falling back (a chunk error must not
+            # send the disc back over a finished stretch)
+            plan.edge_t = max(plan.edge_t, float(((local - geom.centers[edge]) * geom.directions[edge]).sum()))
             look = min(plan.edge_t + 0.006, t_end)
             p, n = self._bevel_target(i, edge, look, 0.0)
             a[SL_P_RIGHT] = p
@@ -431,7 +434,7 @@ class InnerExpert(ScriptedExpert):
         step = plan.phase[3:]
         x_dir = 1.0 if plan.line % 2 == 0 else -1.0
         if step == "approach":
-            plan.line = 0
+            plan.line, plan.on_line = 0, False
             p = self._boss_point(i, -half, lines[0], 0.03)
             a[SL_P_RIGHT] = p
             a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
@@ -446,14 +449,13 @@ class InnerExpert(ScriptedExpert):
             local = self._fix_R[i].T @ (right - self._fix_p[i])
             y = lines[plan.line]
             end = x_dir * half
-            if abs(float(local[1]) - y) > 0.002:   # still shifting to this line
-                p = self._boss_point(i, -end, y, 0.0)
-            else:
-                p = self._boss_point(i, end, y, 0.0)
+            plan.on_line |= abs(float(local[1]) - y) <= 0.002   # once on the line, run it to its end
+            p = self._boss_point(i, end if plan.on_line else -end, y, 0.0)
             a[SL_P_RIGHT] = p
             self._process_cmd(a, plan, st, s.force)
-            if abs(float(local[1]) - y) <= 0.002 and x_dir * float(local[0]) >= half - 0.001:
+            if plan.on_line and x_dir * float(local[0]) >= half - 0.001:
                 plan.line += 1
+                plan.on_line = False
                 if plan.line >= len(lines):
                     self._go(plan, "bo_lift")
         elif step == "lift":

@@ -10,11 +10,13 @@ replaceable assembly boss in the cavity centre). All numbers come from the ``[se
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 
 import sapien
 
-from .robots import render_device_available
+from .robots import cache_dir, render_device_available
 from .scene_common import add_vertical_mount_link
 
 BODY_COLOR = [0.70, 0.72, 0.76, 1.0]
@@ -144,15 +146,43 @@ def build_fixture(scene, fix: dict, sec: dict, position, top: float, cradle_mass
     _box(root, [0, 0, bh / 2], [fix["cradle_half"], fix["cradle_half"], bh / 2], FIXTURE_COLOR, 1000.0, visuals=visuals)
     cradle = add_vertical_mount_link(builder, root, f"{name}_cradle", f"{name}_mount_joint")
     ct, ch = fix["cradle_thickness"], fix["cradle_half"]
-    plate_z = top - ct / 2
-    boxes = [([0, 0, plate_z], [ch, ch, ct / 2])]
-    lh, ls = fix["locator_height"], fix["locator_size"]
+    lh, ls, lead = fix["locator_height"], fix["locator_size"], fix["locator_lead_in"]
     inner = sec["outer_half"] + fix["locator_clearance"]
+    # L-shaped corner locators, each leg a block whose top edge toward the section carries a 45 deg
+    # lead-in chamfer (as on real fixture locators: a part set down within the lead-in slides into place)
+    section = [(0.0, 0.0), (0.0, lh - lead), (lead, lh), (ls, lh), (ls, 0.0)]   # (out from the section, up)
+    prisms = []
     for sx in (-1, 1):
-        for sy in (-1, 1):   # L-shaped corner locators: one block along x, one along y
-            boxes.append(([sx * (inner - ls / 2 + ls), sy * (inner - ls), top + lh / 2], [ls / 2, ls, lh / 2]))
-            boxes.append(([sx * (inner - ls), sy * (inner - ls / 2 + ls), top + lh / 2], [ls, ls / 2, lh / 2]))
-    vol = sum(8 * h[0] * h[1] * h[2] for _, h in boxes)
-    for c, h in boxes:
-        _box(cradle, c, h, FIXTURE_COLOR, cradle_mass / vol, visuals=visuals)
+        for sy in (-1, 1):            # at each corner one leg faces the section's x side, one its y side
+            prisms.append(_locator_leg(section, 0, sx, inner, sorted((sy * (inner - 2 * ls), sy * inner)), top))
+            prisms.append(_locator_leg(section, 1, sy, inner, sorted((sx * (inner - 2 * ls), sx * inner)), top))
+    plate_vol = 8 * ch * ch * ct / 2
+    leg_area = ls * lh - lead * lead / 2
+    vol = plate_vol + len(prisms) * leg_area * 2 * ls
+    _box(cradle, [0, 0, top - ct / 2], [ch, ch, ct / 2], FIXTURE_COLOR, cradle_mass / vol, visuals=visuals)
+    for path in prisms:
+        cradle.add_convex_collision_from_file(str(path), density=cradle_mass / vol)
+        if visuals:
+            cradle.add_visual_from_file(str(path), material=sapien.render.RenderMaterial(base_color=FIXTURE_COLOR))
     return builder.build(name=name, fix_root_link=True)
+
+
+def _locator_leg(section, axis: int, side: int, inner: float, span: tuple[float, float], top: float):
+    """OBJ file (cached) of one locator leg: the (out, up) ``section`` polygon extruded over ``span``
+    along the other horizontal axis; ``axis`` 0 = the leg faces the section's x side, ``side`` its sign."""
+    verts = []
+    for w in span:
+        for u, z in section:
+            d = side * (inner + u)
+            verts.append((d, w, top + z) if axis == 0 else (w, d, top + z))
+    n = len(section)
+    faces = [[1 + k for k in range(n)], [n + 1 + k for k in reversed(range(n))]]
+    faces += [[1 + k, 1 + (k + 1) % n, n + 1 + (k + 1) % n, n + 1 + k] for k in range(n)]
+    text = "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in verts)
+    text += "".join("f " + " ".join(str(i) for i in f) + "\n" for f in faces)
+    path = cache_dir() / f"locator_{hashlib.sha1(text.encode()).hexdigest()[:16]}.obj"
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    return path

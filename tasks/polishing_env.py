@@ -38,7 +38,6 @@ from .arm_ik import ArmIK
 from .contact_meter import ContactMeter
 from .process_controller import ACTION_DIM, I_FORCE, I_VACUUM, ProcessController, action_bounds, sanitize
 from .process_sim import ProcessRates, RoughnessLaw, SurfaceRegion, smooth_field
-from .robots import HEAD_STIFFNESS
 from .rotations import matrix_to_quat, quat_to_matrix
 from .stage_tracker import StageTracker
 from .task_config import TaskConfig, load_task_config
@@ -138,6 +137,7 @@ class PolishingTaskEnv(BaseEnv):
         lay = self.cfg["layout"]
         super()._load_agent(options, [sapien.Pose(p=lay["left_base"]), sapien.Pose(p=lay["right_base"])])
         self.arm_ik = [ArmIK(agent, agent.ee_link_name, agent.arm_joint_names) for agent in self.agent.agents]
+        self.right.flange_stiffness = self.cfg["tool"]["flange_stiffness"]
 
     def _add_regions(self, make_region) -> None:
         """Build ``self.regions`` (name -> SurfaceRegion) for every process stage with ``make_region(stage)``."""
@@ -153,12 +153,13 @@ class PolishingTaskEnv(BaseEnv):
         N, S, d = self.num_envs, len(self.cfg.stages), self.device
         self.tracker = StageTracker(self.cfg.stages, self.cfg.failure_rules, self._flags, self.raw_names, N,
                                     self.cfg.dt, d)
-        self.controller = ProcessController(self.cfg["tool"], HEAD_STIFFNESS, N, self.cfg.dt, d)
+        self.controller = ProcessController(self.cfg["tool"], N, self.cfg.dt, d)
         z = lambda *shape: torch.zeros(N, *shape, device=d)
         self.law_params = z(4)                     # per-env true (C, alpha, beta, gamma)
         self.force_meas = z()                      # N, last measured normal force
         self.feed_meas = z()                       # m/s, achieved tangential speed over the surface
         self.support_force = z()                   # N, left gripper on the workpiece
+        self.press_mode = torch.zeros(N, dtype=torch.bool, device=d)   # gripper arm in joint-impedance press mode
         self.vib_hist = z(self.cfg["mount"]["vibration_window"])
         self.vibration = z()                       # m, workpiece vibration amplitude
         self.excite_amp = z()                      # m, mount base-excitation amplitude
@@ -211,6 +212,27 @@ class PolishingTaskEnv(BaseEnv):
             rest = torch.as_tensor(agent.keyframes["rest"].qpos, dtype=torch.float32, device=d).repeat(n, 1)
             rest[:, :7] = arm
             agent.reset(rest)
+        self._press_set = False
+        self._set_press_mode(torch.zeros(self.num_envs, dtype=torch.bool, device=d))
+
+    def _set_press_mode(self, on: torch.Tensor) -> None:
+        """Gripper arm joint drives for the next step: the ``[press]`` joint impedance where ``on``
+        (N,) (its TCP at the support pad), the stiff position gains elsewhere.
+
+        A torque-controlled arm presses a support in impedance mode: soft enough that the press
+        force changes by about a newton per millimetre of target error, damped enough that the
+        contact still holds the workpiece against the mount's vibration. Changed only on a switch.
+        """
+        if bool((on == self.press_mode).all()) and self._press_set:
+            return
+        self.press_mode = on.clone()
+        self._press_set = True
+        pr = self.cfg["press"]
+        arm = self.left
+        gains = ((pr["joint_stiffness"], pr["joint_damping"]) if bool(on.any())
+                 else (arm.arm_stiffness, arm.arm_damping))
+        for j, limit in zip(arm.robot.active_joints[:7], arm.arm_force_limit):
+            j.set_drive_properties(gains[0], gains[1], limit)
 
     def _reset_mount(self, env_idx) -> None:
         m, n = self.cfg["mount"], len(env_idx)
@@ -244,8 +266,8 @@ class PolishingTaskEnv(BaseEnv):
                 self._init_region_extra(region, st, env_idx[i], g)
             region.reset(env_idx, torch.stack(ra0).to(d), torch.stack(noise).to(d))
         self.tracker.reset(env_idx)
-        for t in (self.force_meas, self.feed_meas, self.support_force, self.vib_hist, self.vibration, self.excite_amp,
-                  self.sim_time, self.counters, self.acc, self.timers, self.activity, self.last_action):
+        for t in (self.force_meas, self.feed_meas, self.support_force, self.press_mode, self.vib_hist, self.vibration,
+                  self.excite_amp, self.sim_time, self.counters, self.acc, self.timers, self.activity, self.last_action):
             t[env_idx] = 0
         for name in self.TASK_STATE:
             getattr(self, name)[env_idx] = 0
@@ -303,18 +325,25 @@ class PolishingTaskEnv(BaseEnv):
                             dtype=torch.float32, device=self.device)
         if a.ndim == 1:
             a = a.unsqueeze(0)
-        if a.shape[-1] != ACTION_DIM:
-            raise ValueError(f"action must have {ACTION_DIM} entries per env, got shape {tuple(a.shape)}")
+        if a.ndim != 2 or a.shape[-1] != ACTION_DIM or a.shape[0] != self.num_envs:
+            raise ValueError(f"action must have shape ({self.num_envs}, {ACTION_DIM}) or ({ACTION_DIM},) for "
+                             f"{self.num_envs} env(s), got {tuple(a.shape)}")
         a, nonfinite, clipped = sanitize(a, self._act_lo, self._act_hi)
         self.counters[:, 0] += nonfinite
         self.counters[:, 1] += clipped
         self._init_refs()
         pos, rot, grip = self.controller.step(a, self.force_meas)
+        self._apply_flange()
         self.last_action = a
         self.contacts.clear()
         super()._step_action(self._robot_actions(pos, rot, grip))
         self._after_control(a)
         return a
+
+    def _apply_flange(self) -> None:
+        """Spindle head drive after a controller step: the contact flange holding the commanded
+        force in process mode, the passive spring otherwise (all envs share the mode on GPU)."""
+        self.right.set_head_drive(bool(self.controller.process_mode.any()), self.controller.head_target())
 
     def _init_refs(self):
         need = ~self.ref_ready
@@ -402,6 +431,7 @@ class PolishingTaskEnv(BaseEnv):
         self.support_force = torch.linalg.norm(sup, dim=-1)
         near_pad = torch.linalg.norm(self.to_local(self.left.tcp.pose.p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
         holding = near_pad & (self.support_force > 1.0)
+        self._set_press_mode(near_pad)
         # workpiece vibration amplitude (m) from the RMS of step-to-step mount displacement: a sinusoid
         # A sin(w t) sampled every dt has step differences of RMS sqrt(2) A sin(w dt / 2); slow
         # quasi-static sag under the pressing forces barely contributes.
@@ -559,12 +589,43 @@ class PolishingTaskEnv(BaseEnv):
             p_l, n_l = self._region_entry(st)
             n_w = self.to_world(n_l, vec=True)
             self._teleport_tcp(1, self.to_world(p_l), frame_with_z(-n_w))
-            self.controller.spindle_rpm[:] = st["spindle_rpm"]
+            self.controller.spindle_rpm[:] = st["spindle_rpm"] if st.params.get("entry_spindle_on", False) else 0.0
+            if st.index > self._stab_idx:
+                self._press_pad()
         else:
             self._prompt_task_stage(st)
         self._sim_version += 1
         self.ref_ready[:] = False
         self._init_refs()
+
+    def _press_pad(self) -> None:
+        """Entry state that a successful stabilisation leaves: the closed gripper pressing the pad.
+
+        The TCP is put ``entry_clearance`` above the pad top with its joint drives aimed
+        ``entry_depth`` below it in press mode, then the physics settles for ``entry_settle_s``
+        (no control step, no process) so the press force is in the stabilisation band when the
+        policy takes over; ``support_force`` is measured over the last substeps."""
+        pr = self.cfg["press"]
+        top = self.to_world(self._pad_top.to(self.device))
+        R = LEFT_DOWN.unsqueeze(0)
+        self._teleport_tcp(0, top + torch.tensor([[0.0, 0.0, pr["entry_clearance"]]]), R, finger=0.0)
+        arm, ik = self.left, self.arm_ik[0]
+        target = Pose.create_from_pq(top - torch.tensor([[0.0, 0.0, pr["entry_depth"]]]) - arm.robot.pose.p,
+                                     matrix_to_quat(R))
+        q = arm.robot.get_qpos().clone()
+        q[:, ik.arm_idx] = ik.solve(target)
+        arm.robot.set_joint_drive_targets(q, joints=arm.robot.active_joints)
+        self._set_press_mode(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        n = max(1, round(pr["entry_settle_s"] * self.cfg.sim_freq))
+        for k in range(n):
+            if k == n - 3:
+                self.contacts.clear()
+            self.scene.step()
+            self.contacts.accumulate()
+        forces = self.contacts.read()
+        self.support_force = torch.linalg.norm(sum(f for k, f in forces.items() if k.startswith("support_")), dim=-1)
+        self._sim_version += 1
+        self._frame_cache = None
 
     def skip_to_stage(self, target: int, env_idx: torch.Tensor | None = None) -> None:
         """Jump ``env_idx`` (default all) over the stages before ``target`` without judging them
@@ -611,6 +672,21 @@ class PolishingTaskEnv(BaseEnv):
 
     # ------------------------------------------------------------------ obs / info / reward
     def _get_obs_extra(self, info: dict):
+        """Task part of the observation (every mode; object poses in state modes only):
+
+        * ``left_tcp_pose``, ``right_tcp_pose`` (N, 7): TCP poses, world [p m, q wxyz];
+        * ``force`` (N, 1) N: normal polishing force of the spindle head, with sensor noise (the
+          head's force sensor);
+        * ``tool_mode`` (N, 3): spindle rpm / 1000 (tachometer), gripper opening m (finger
+          encoders), vacuum on;
+        * ``support_force`` (N, 1) N: magnitude of the contact force between the gripper arm and
+          the workpiece (the pad press while stabilising), substep-averaged: what the arm's joint
+          torque sensing gives;
+        * ``surface_finish``: per worked region, (N, ``observation.finish_bins``) processed
+          fraction of the region's cells per angular sector about its centre (cells with at least
+          the stage's ``min_dwell`` s of disc contact): what a camera sees as the polished area.
+          It says where the disc has worked, not how rough the surface is.
+        """
         obs = dict(
             left_tcp_pose=self.left.tcp.pose.raw_pose,
             right_tcp_pose=self.right.tcp_pose.raw_pose,
@@ -619,6 +695,10 @@ class PolishingTaskEnv(BaseEnv):
                                    self.left.robot.get_qpos()[:, -2:].sum(1),
                                    (self.last_action[:, I_VACUUM] > 0).float()], dim=1),
         )
+        obs["support_force"] = self.support_force.unsqueeze(1)
+        bins = self.cfg["observation"]["finish_bins"]
+        obs["surface_finish"] = {name: region.finish_map(self.cfg.stages[self.region_stage[name]]["min_dwell"], bins)
+                                 for name, region in self.regions.items()}
         if self._obs_mode in ("state", "state_dict"):
             obs.update(self._object_poses())
         return obs
@@ -656,8 +736,8 @@ class PolishingTaskEnv(BaseEnv):
         return info["success"].float()
 
     # ------------------------------------------------------------------ state (for replay)
-    _BUFFERS = ("law_params", "force_meas", "feed_meas", "support_force", "vib_hist", "vibration", "excite_amp",
-                "sim_time", "counters", "acc", "timers", "ref_ready", "face_prev", "activity", "last_action")
+    _BUFFERS = ("law_params", "force_meas", "feed_meas", "support_force", "press_mode", "vib_hist", "vibration",
+                "excite_amp", "sim_time", "counters", "acc", "timers", "ref_ready", "face_prev", "activity", "last_action")
 
     def _task_state(self) -> dict[str, torch.Tensor]:
         parts = {}
@@ -699,6 +779,10 @@ class PolishingTaskEnv(BaseEnv):
                 setattr(self, k, v.clone())
         for owner, tensors in restored.items():
             self._state_owner(owner).load_state_tensors(tensors)
+        self._press_set = False               # drive gains follow the restored press and flange modes
+        self._set_press_mode(self.press_mode.clone())
+        self.right._flange_on = not bool(self.controller.process_mode.any())
+        self._apply_flange()
 
     def _lookup(self, key: str) -> torch.Tensor:
         owner, _, attr = key.partition(".")

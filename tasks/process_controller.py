@@ -8,8 +8,12 @@ Behaviour per control step (dt):
 * Both pose references move toward their targets at most ``approach_speed`` (m/s) and
   ``rot_speed`` (rad/s). On the spindle arm in process mode (spindle on and F >= 0.5 N) the motion
   perpendicular to the tool axis is limited to the feed ``v`` instead, and the reference along the
-  tool axis is pushed past the target by F / k_head (compliant head feed-forward) plus an integral
-  admittance correction from the measured force.
+  tool axis is pushed past the target by the active contact flange's mid-stroke (``flange_mid``)
+  plus an integral admittance correction from the measured force. In process mode the flange
+  (the spindle head's actuator, as on industrial polishing cells) presses the disc with the
+  commanded F wherever it sits in its stroke, give or take ``flange_stiffness`` N/m around the
+  middle: ``head_target`` gives its drive target. Outside process mode the head is a passive
+  spring (``robots.HEAD_STIFFNESS``) about its end stop.
 * The spindle follows its command with a first-order lag.
 * Non-finite entries are replaced by 0 (then clipped); out-of-range entries are clipped to the
   action box. Both are counted per env.
@@ -66,16 +70,17 @@ def _rotate_toward(R: torch.Tensor, R_target: torch.Tensor, max_angle: float) ->
 class ProcessController:
     """Batched controller state: pose references, spindle speed, admittance integral."""
 
-    def __init__(self, tool: dict, head_stiffness: float, num_envs: int, dt: float, device="cpu"):
-        self.tool, self.k_head, self.dt = tool, head_stiffness, dt
+    def __init__(self, tool: dict, num_envs: int, dt: float, device="cpu"):
+        self.tool, self.dt = tool, dt
         z = dict(device=device)
         self.ref_pos = torch.zeros(num_envs, 2, 3, **z)      # left, right (world, m)
         self.ref_rot = torch.eye(3, **z).repeat(num_envs, 2, 1, 1)
         self.spindle_rpm = torch.zeros(num_envs, **z)
         self.adm = torch.zeros(num_envs, **z)                # m along the tool axis
         self.process_mode = torch.zeros(num_envs, dtype=torch.bool, **z)
+        self.force_cmd = torch.zeros(num_envs, **z)          # N, force the flange holds (0 outside process mode)
 
-    _STATE = ("ref_pos", "ref_rot", "spindle_rpm", "adm", "process_mode")
+    _STATE = ("ref_pos", "ref_rot", "spindle_rpm", "adm", "process_mode", "force_cmd")
 
     def state_tensors(self):
         return {k: getattr(self, k) for k in self._STATE}
@@ -89,10 +94,17 @@ class ProcessController:
         self.spindle_rpm[env_idx] = 0.0
         self.adm[env_idx] = 0.0
         self.process_mode[env_idx] = False
+        self.force_cmd[env_idx] = 0.0
 
     def start_references(self, env_idx, pos: torch.Tensor, rot: torch.Tensor) -> None:
         """Start the pose references at the current TCP poses: pos (n, 2, 3), rot (n, 2, 3, 3)."""
         self.ref_pos[env_idx], self.ref_rot[env_idx] = pos, rot
+
+    def head_target(self) -> torch.Tensor:
+        """(N,) drive target (m, head joint position; 0 = extended end stop, negative = pushed in) of
+        the contact flange in process mode: at stroke ``flange_mid`` its spring of
+        ``flange_stiffness`` N/m presses with exactly the commanded force."""
+        return self.force_cmd / self.tool["flange_stiffness"] - self.tool["flange_mid"]
 
     def step(self, a: torch.Tensor, measured_force: torch.Tensor):
         """One control step. a (N, 18) clean action; measured_force (N,) N.
@@ -117,6 +129,7 @@ class ProcessController:
 
         force_cmd = a[:, I_FORCE]
         self.process_mode = spindle_on & (force_cmd >= PROCESS_MODE_MIN_FORCE)
+        self.force_cmd = torch.where(self.process_mode, force_cmd, torch.zeros_like(force_cmd))
         axis = self.ref_rot[:, 1, :, 2]                      # tool z axis (points out of the tool)
         delta = a[:, SL_P_RIGHT] - self.ref_pos[:, 1]
         along = (delta * axis).sum(-1, keepdim=True) * axis
@@ -127,7 +140,7 @@ class ProcessController:
         err = torch.where(self.process_mode, force_cmd - measured_force, torch.zeros_like(force_cmd))
         self.adm = torch.where(self.process_mode, self.adm + tool["admittance_gain"] * err * dt, torch.zeros_like(self.adm))
         self.adm = self.adm.clamp(-tool["admittance_limit"], tool["admittance_limit"])
-        push = torch.where(self.process_mode, force_cmd / self.k_head + self.adm, torch.zeros_like(self.adm))
+        push = torch.where(self.process_mode, tool["flange_mid"] + self.adm, torch.zeros_like(self.adm))
         pos = self.ref_pos.clone()
         pos[:, 1] = pos[:, 1] + axis * push.unsqueeze(-1)
         grip = torch.where(a[:, I_GRIP] > 0, -torch.ones(N, device=a.device), torch.ones(N, device=a.device))

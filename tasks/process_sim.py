@@ -310,6 +310,21 @@ class SurfaceRegion:
     def ra_points(self) -> torch.Tensor:
         return self.ra[:, self.points]
 
+    def finish_map(self, min_dwell: float, n_bins: int) -> torch.Tensor:
+        """(N, n_bins) processed fraction (cells with at least ``min_dwell`` s of contact) per angular
+        sector of the region about its geometry's centre: what a camera sees as the polished area.
+        Sectors holding no cell read 0."""
+        if getattr(self, "_bins", None) is None or self._bins[0] != n_bins:
+            centre = getattr(self.geometry, "center", torch.zeros(2))[:2].to(self.device)
+            rel = self.uv[:, :2] - centre
+            ang = torch.atan2(rel[:, 1], rel[:, 0])
+            idx = ((ang + math.pi) / (2 * math.pi) * n_bins).long().clamp(0, n_bins - 1)
+            count = torch.zeros(n_bins, device=self.device).index_add_(0, idx, torch.ones_like(ang))
+            self._bins = (n_bins, idx, count.clamp(min=1))
+        _, idx, count = self._bins
+        done = (self.dwell >= min_dwell).float()
+        return torch.zeros(self.num_envs, n_bins, device=self.device).index_add_(1, idx, done) / count
+
     def dust_fraction(self) -> torch.Tensor:
         """Remaining / generated dust (N,); 0 where none was generated."""
         made = self.dust_made.sum(dim=1)

@@ -434,6 +434,8 @@ class SrdpPandaSpindle(BaseAgent):
         names = [j.name for j in self.robot.active_joints]
         self._head_qidx = names.index(self.head_joint_name)
         self.head_joint.set_drive_properties(HEAD_STIFFNESS, HEAD_DAMPING)
+        self._flange_on = False
+        self.flange_stiffness = HEAD_STIFFNESS    # the env sets its task's flange stiffness
         self._set_head_target()
 
     def _set_head_target(self):
@@ -443,7 +445,20 @@ class SrdpPandaSpindle(BaseAgent):
 
     def reset(self, init_qpos: torch.Tensor = None):
         super().reset(init_qpos)
-        self._set_head_target()
+        self._flange_on = True
+        self.set_head_drive(False)
+
+    def set_head_drive(self, flange: bool, target: torch.Tensor | None = None) -> None:
+        """Head joint drive: the contact flange (``stiffness`` N/m toward ``target`` (N,) m, set by the
+        env in process mode) when ``flange``, else the passive spring about the end stop."""
+        if flange:
+            self.head_joint.set_drive_target(target if self.scene.gpu_sim_enabled else float(target[0]))
+        if flange != self._flange_on:
+            self._flange_on = flange
+            k = self.flange_stiffness if flange else HEAD_STIFFNESS
+            self.head_joint.set_drive_properties(k, HEAD_DAMPING)
+            if not flange:
+                self._set_head_target()
 
     @property
     def head_compression(self) -> torch.Tensor:
