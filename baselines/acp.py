@@ -261,6 +261,10 @@ class ACPTrainer(MethodTrainer):
         ds.replace_actions(acp_labels(ds.actions, force, cfg.rule))
         return ds
 
+    def relative_targets(self, cfg: ACPTrainConfig) -> dict[int, str]:
+        """As DP's, plus the virtual target p_v (18:21), relative to the spindle TCP like p_ref."""
+        return {**super().relative_targets(cfg), 18: "right"}
+
     def method_config(self, cfg: ACPTrainConfig) -> dict[str, Any]:
         return dict(cfg.rule.to_dict(), env_action_dim=ENV_ACTION_DIM, force_max=task_force_max(cfg.task),
                     force_signal=FORCE_SIGNAL)

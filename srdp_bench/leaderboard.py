@@ -50,6 +50,7 @@ import fcntl
 import gzip
 import json
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -827,6 +828,11 @@ def _provenance_table(records: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def _version_key(version: str) -> tuple:
+    """Sort key of a task data version like ``coating-1.1`` (numeric parts compared as numbers)."""
+    return tuple(int(p) if p.isdigit() else p for p in re.split(r"[.-]", str(version)))
+
+
 def render_markdown(records: list[dict]) -> str:
     """``leaderboard/README.md`` for ``records`` (deterministic: no timestamps of its own)."""
     tasks = sorted({t for r in records for t in r["tasks"]})
@@ -849,17 +855,24 @@ def render_markdown(records: list[dict]) -> str:
         out += ["No runs yet: `python -m srdp_bench.leaderboard add RUN_DIR`.", ""]
     gone = superseded(records)
     for t in tasks:
-        recs = [r for r in records if t in r["tasks"] and r["run_id"] not in gone.get(t, {})]
-        comp = [r for r in recs if r["protocol"]["kind"] == "comparison"]
-        abl = [r for r in recs if r["protocol"]["kind"] == "ablation"]
-        env = (comp or abl)[0]["results"][t]["env_id"]
-        out += [f"## {t} (`{env}`)", ""]
-        if comp:
-            out += _task_tables(t, comp, "Comparison")
-        else:
-            out += ["### Comparison", "", "No comparison runs yet.", ""]
-        if abl:
-            out += _task_tables(t, abl, "Ablation (simplified workflows)")
+        live = [r for r in records if t in r["tasks"] and r["run_id"] not in gone.get(t, {})]
+        # runs on different versions of a task's data measure different tasks: never ranked together
+        versions = sorted({r["results"][t]["task_version"] for r in live}, key=_version_key, reverse=True)
+        for n, version in enumerate(versions):
+            recs = [r for r in live if r["results"][t]["task_version"] == version]
+            comp = [r for r in recs if r["protocol"]["kind"] == "comparison"]
+            abl = [r for r in recs if r["protocol"]["kind"] == "ablation"]
+            env = (comp or abl)[0]["results"][t]["env_id"]
+            out += [f"## {t} (`{env}`, task data `{version}`)", ""]
+            if n:
+                out += [f"Runs on an earlier version of the task data than `{versions[0]}`: not comparable with the "
+                        "tables above.", ""]
+            if comp:
+                out += _task_tables(t, comp, "Comparison")
+            else:
+                out += ["### Comparison", "", "No comparison runs yet.", ""]
+            if abl:
+                out += _task_tables(t, abl, "Ablation (simplified workflows)")
     if records:
         out += _provenance_table(records)
     marks = []

@@ -52,6 +52,10 @@ from srdp_bench.diffusion.policy import DiffusionPolicy, bare_env_id
 RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every", "progress",
                       "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos")
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
+POSITION_TARGETS = ("tcp", "world")
+#: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
+TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
+NORMALIZER_FIT_WINDOWS = 20000   # windows the action normaliser is fitted on (evenly spaced)
 
 
 def task_env_ids() -> dict[str, str]:
@@ -90,6 +94,12 @@ class TrainConfig:
     """env-action indices where axis-angle triplets start; the model sees them as 6-D rotations"""
     binary_dims: tuple[int, ...] = (15, 16, 17)
     """two-valued env-action dims (tool modes); decoded samples snap to the demonstrated values"""
+    position_targets: str = "tcp"
+    """tcp: position targets relative to the arm's current TCP (from the observation); world: absolute"""
+    norm_quantile: float = 0.005
+    """normaliser bounds at this quantile and 1 - it (outliers excluded); 0: min and max"""
+    obs_clamp: float = 1.5
+    """normalised observations are clamped to +- this"""
     max_trajectories: int = 0
     """use only the first N trajectories (0: all)"""
     seed: int = 0
@@ -139,6 +149,11 @@ class TrainConfig:
             raise ValueError("need 0 <= --ema-max-decay < 1 and --ema-power > 0")
         if self.ship_dtype not in SHIP_DTYPES:
             raise ValueError(f"--ship-dtype must be one of {', '.join(SHIP_DTYPES)}, got {self.ship_dtype!r}")
+        if self.position_targets not in POSITION_TARGETS:
+            raise ValueError(f"--position-targets must be one of {', '.join(POSITION_TARGETS)}, "
+                             f"got {self.position_targets!r}")
+        if not 0 <= self.norm_quantile < 0.5 or not self.obs_clamp > 0:
+            raise ValueError("need 0 <= --norm-quantile < 0.5 and --obs-clamp > 0")
         if self.device != "cpu" and not self.device.startswith("cuda"):
             raise ValueError(f"--device must be cpu or cuda[:N], got {self.device!r}")
 
@@ -198,11 +213,30 @@ class MethodTrainer:
         return DemoDataset(cfg.demo_paths, cfg.model.obs_horizon, cfg.model.pred_horizon,
                            max_trajectories=cfg.max_trajectories)
 
+    def relative_targets(self, cfg: TrainConfig) -> dict[int, str]:
+        """Model-side action index where each position-target triplet starts -> the arm whose TCP it
+        is relative to (``position_targets="tcp"``)."""
+        return {0: "left", 3: "right"}
+
     def codec(self, cfg: TrainConfig, ds: DemoDataset) -> ActionCodec:
-        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, cfg.binary_dims)
+        relative = {}
+        if cfg.position_targets == "tcp":
+            layout = task_state_layout(cfg.task)
+            if ds.obs_dim != max(stop for _, stop in layout.values()):
+                raise ValueError(f"the demos' observations have {ds.obs_dim} values, the {cfg.task} task's state "
+                                 f"{max(stop for _, stop in layout.values())}: regenerate the demos")
+            relative = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
+        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, cfg.binary_dims, relative)
 
     def fit_normalizers(self, cfg: TrainConfig, ds: DemoDataset, codec: ActionCodec) -> dict[str, MinMaxNormalizer]:
-        return {"obs": MinMaxNormalizer.fit(ds.obs), "action": MinMaxNormalizer.fit(codec.encode(ds.actions))}
+        """Observation and (encoded) action bounds at ``norm_quantile``; binary commands keep their two
+        values. Relative actions are fitted on evenly spaced windows (each needs its reference obs)."""
+        idx = torch.linspace(0, len(ds) - 1, min(len(ds), NORMALIZER_FIT_WINDOWS)).long()
+        batch = ds.get_batch(idx)
+        enc = codec.encode(batch["action"], batch["obs"][:, -1])
+        exact = tuple(codec.encoded_index(i) for i in codec.binary)
+        return {"obs": MinMaxNormalizer.fit(ds.obs, quantile=cfg.norm_quantile, clamp=cfg.obs_clamp),
+                "action": MinMaxNormalizer.fit(enc, quantile=cfg.norm_quantile, clamp=1.0, exact_dims=exact)}
 
     def extra_cond_dim(self, cfg: TrainConfig) -> int:
         return 0
@@ -266,6 +300,18 @@ def lr_lambda(warmup: int, total: int) -> Callable[[int], float]:
 def epoch_permutation(n: int, seed: int, epoch: int) -> torch.Tensor:
     g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
     return torch.randperm(n, generator=g)
+
+
+def task_state_layout(task: str) -> dict[str, tuple[int, int]]:
+    """The task's flat state layout (``PolishingTaskEnv.state_layout``), from a freshly reset env."""
+    from srdp_bench.evaluation.runner import make_task_env
+
+    env = make_task_env(task)
+    try:
+        env.reset(seed=0)
+        return env.unwrapped.state_layout()
+    finally:
+        env.close()
 
 
 def protocol_version(name: str = "paper") -> str | None:
@@ -432,8 +478,8 @@ class Run:
 
     def prepare(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out = {k: v.to(self.device) for k, v in batch.items()}
+        out["action"] = self.normalizers["action"].normalize(self.codec.encode(out["action"], out["obs"][:, -1]))
         out["obs"] = self.normalizers["obs"].normalize(out["obs"])
-        out["action"] = self.normalizers["action"].normalize(self.codec.encode(out["action"]))
         if "obs_long" in out:
             out["obs_long"] = self.normalizers["obs"].normalize(out["obs_long"])
         return out

@@ -228,11 +228,16 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         tilt = torch.acos(rel_R[:, 2, 2].clamp(-1.0, 1.0))
         return torch.linalg.norm(rel_p[:, :2], dim=-1), yaw, tilt
 
-    def _evaluate_task_stage(self, st):
+    def _within_fixture_tolerance(self) -> torch.Tensor:
+        """(N,) the section's pose on the fixture is within the fixture's tolerances."""
         fix = self.cfg["fixture"]
         err, yaw, tilt = self.transport_error()
+        return (err <= fix["pose_tolerance"]) & (yaw <= fix["yaw_tolerance"]) & (tilt <= fix["tilt_tolerance"])
+
+    def _evaluate_task_stage(self, st):
+        err, yaw, tilt = self.transport_error()
         placed = self.timers[:, TIMER_REST] >= st["hold_time"]
-        within = (err <= fix["pose_tolerance"]) & (yaw <= fix["yaw_tolerance"]) & (tilt <= fix["tilt_tolerance"])
+        within = self._within_fixture_tolerance()
         flags = {"transport_deviation": ~(placed & within)}
         raw = dict(transport_error=err, transport_yaw_error=yaw, transport_tilt=tilt)
         return placed & within, flags, raw
@@ -262,15 +267,25 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         p = torch.tensor([[-b, -b, self.cfg["section"]["boss_top"] + hover]])
         return p, torch.tensor([[0.0, 0.0, 1.0]])
 
+    def _place_on_fixture(self) -> None:
+        """The section at rest at its nominal pose on the fixture (what a successful transport leaves)."""
+        self.section.set_root_pose(self.fixture_target())
+        self.section.set_root_linear_velocity(torch.zeros(1, 3))
+        self.section.set_root_angular_velocity(torch.zeros(1, 3))
+        self._sim_version += 1
+
+    def _prepare_process_entry(self, st) -> None:
+        """Before a prompted chamfer or boss stage: a section that is not on the fixture within its
+        tolerances (the workflow was skipped, or the transport went wrong) is put there."""
+        if not bool(self._within_fixture_tolerance()[0]):
+            self._place_on_fixture()
+
     def _prompt_task_stage(self, st) -> None:
         """Stabilisation: the section placed on the fixture at its nominal pose, both arms released,
         the spindle retracted and the open gripper above the pad. Transport needs no entry state."""
         if st.kind != "stabilise":
             return
-        self.section.set_root_pose(self.fixture_target())
-        self.section.set_root_linear_velocity(torch.zeros(1, 3))
-        self.section.set_root_angular_velocity(torch.zeros(1, 3))
-        self._sim_version += 1
+        self._place_on_fixture()
         self._teleport_tcp(1, self._retract_point(), frame_with_z(torch.tensor([[0.0, 0.0, -1.0]])))
         above = self.to_world(self._pad_top.cpu()) + torch.tensor([[0.0, 0.0, ENTRY_ABOVE_PAD]])
         self._teleport_tcp(0, above, LEFT_DOWN.unsqueeze(0), finger=GRIPPER_OPEN)

@@ -586,6 +586,7 @@ class PolishingTaskEnv(BaseEnv):
             raise NotImplementedError("prompt_stage entry states are built on the CPU backend only")
         st = self.cfg.stages[int(self.tracker.stage[0])]
         if st.kind in PROCESS_KINDS:
+            self._prepare_process_entry(st)
             p_l, n_l = self._region_entry(st)
             n_w = self.to_world(n_l, vec=True)
             self._teleport_tcp(1, self.to_world(p_l), frame_with_z(-n_w))
@@ -639,6 +640,10 @@ class PolishingTaskEnv(BaseEnv):
         self.timers[mask] = 0
         if int(target) < len(self.cfg.stages):
             self.prompt_stage(env_idx)
+
+    def _prepare_process_entry(self, st) -> None:
+        """Hook: put the scene in the state a successful previous stage leaves before a process stage's
+        entry (the inner task places a section that is not on its fixture)."""
 
     def _region_entry(self, st) -> tuple[torch.Tensor, torch.Tensor]:
         """Hook: local point (1, 3) ``ENTRY_HOVER`` off the start of ``st``'s path and the surface normal (1, 3)."""
@@ -702,6 +707,31 @@ class PolishingTaskEnv(BaseEnv):
         if self._obs_mode in ("state", "state_dict"):
             obs.update(self._object_poses())
         return obs
+
+    def state_layout(self) -> dict[str, tuple[int, int]]:
+        """Where each key of the observation lies in the flat ``state`` vector, as ``{"agent/<uid>/qpos":
+        (start, stop), ..., "extra/left_tcp_pose": (start, stop), "extra/surface_finish/square": ...}``
+        (ManiSkill flattens the state dict in insertion order). What policies may use to find, e.g.,
+        the TCP positions in a flat observation; checked against the flat size."""
+        obs = self._get_obs_state_dict(self.get_info())
+        layout: dict[str, tuple[int, int]] = {}
+        pos = 0
+
+        def walk(d: dict, prefix: str) -> None:
+            nonlocal pos
+            for k, v in d.items():
+                if isinstance(v, dict):
+                    walk(v, f"{prefix}{k}/")
+                    continue
+                width = 1 if v.dim() == 1 else int(v.shape[-1])
+                layout[prefix + k] = (pos, pos + width)
+                pos += width
+
+        walk(obs, "")
+        total = int(self.single_observation_space.shape[-1]) if self._obs_mode == "state" else pos
+        if pos != total:
+            raise RuntimeError(f"state layout covers {pos} values, the flat state has {total}")
+        return layout
 
     def _object_poses(self) -> dict[str, torch.Tensor]:
         """Hook: task object poses (N, 7) for state observation modes."""

@@ -292,7 +292,7 @@ def test_ctrl_c_stops_cleanly_with_the_rows_written_so_far(proto, tmp_path, caps
 
 # ----------------------------------------------------------------------------- train and demos
 TINY = ["--model.down-dims", "16", "32", "--model.n-groups", "4", "--model.step-embed-dim", "16", "--batch-size", "8",
-        "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--steps", "2"]
+        "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--steps", "2", "--position-targets", "world"]
 
 
 def train(demos, out, task="coating"):

@@ -2,8 +2,20 @@
 
 import pytest
 
+from _tiny_training import env_sized_checkpoint
 from srdp_bench.bench import BenchConfig, latency_ratios, latency_stage
 from srdp_bench.policy_bench import measure_chunk_latency
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Untrained checkpoints that fit the coating env (timing does not depend on what was learned)."""
+    import srdp_bench.baselines  # noqa: F401  (registers the trainers)
+    from srdp_bench.baselines.acp import ACPTrainConfig
+    from srdp_bench.training import TrainConfig
+
+    tmp = tmp_path_factory.mktemp("ck")
+    return {"dp": env_sized_checkpoint("dp", TrainConfig, tmp), "acp": env_sized_checkpoint("acp", ACPTrainConfig, tmp)}
 
 
 def test_latency_stage_defaults_to_the_first_polishing_stage():
@@ -19,21 +31,21 @@ def test_latency_ratios_are_against_dp_measured_in_the_same_run():
     assert latency_ratios({"srdp": rec["srdp"]}) == {}
 
 
-def test_chunk_latency_runs_in_the_requested_stage_and_rejects_unknown_ones():
-    out = measure_chunk_latency("dp", "coating", chunks=2, warmup=0, stage="circular_hole_polishing")
+def test_chunk_latency_runs_in_the_requested_stage_and_rejects_unknown_ones(checkpoints):
+    out = measure_chunk_latency("dp", "coating", checkpoints["dp"], chunks=2, warmup=0, stage="circular_hole_polishing")
     assert out["stage"] == "circular_hole_polishing" and out["n"] == 2
     assert out["per_step_ms"] > 0 and out["p50_ms"] > 0
     assert out["parts"] == {}                              # DP reports no hook timings
     with pytest.raises(ValueError, match="valid: auxiliary_stabilisation"):
-        measure_chunk_latency("dp", "coating", chunks=1, warmup=0, stage="buffing")
+        measure_chunk_latency("dp", "coating", checkpoints["dp"], chunks=1, warmup=0, stage="buffing")
 
 
-def test_several_policies_are_timed_interleaved_in_their_own_envs(monkeypatch):
+def test_several_policies_are_timed_interleaved_in_their_own_envs(monkeypatch, checkpoints):
     import srdp_bench.policy_bench as pb
 
     order = []
     real = pb._ChunkTimer.next_chunk
     monkeypatch.setattr(pb._ChunkTimer, "next_chunk", lambda self, record: (order.append(self.name), real(self, record)))
-    out = pb.measure_chunk_latencies(["dp", "acp"], "coating", chunks=2, warmup=1)
+    out = pb.measure_chunk_latencies(["dp", "acp"], "coating", checkpoints, chunks=2, warmup=1)
     assert order == ["dp", "acp"] * 3
     assert {k: v["n"] for k, v in out.items()} == {"dp": 2, "acp": 2}

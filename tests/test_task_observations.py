@@ -45,16 +45,26 @@ def test_new_keys_are_in_the_flat_state_too(env):
     flat.close()
 
 
-def test_a_prompted_process_stage_starts_with_the_pad_pressed_and_the_tool_as_demonstrated(env):
-    u, st = _prompt_first_process_stage(env, 9401)
-    ex = _extra(env)
+#: spindle running when each process stage begins in the demonstrations (the expert starts the boss
+#: while the chamfer's leave time runs; every other approach runs with the spindle off)
+DEMO_SPINDLE_AT_START = {"square_hole_polishing": False, "circular_hole_polishing": False,
+                         "chamfer_refinement": False, "assembly_surface_polishing": True}
+
+
+def test_every_prompted_process_stage_starts_with_the_pad_pressed_and_the_tool_as_demonstrated(env):
+    u = env.unwrapped
     lo, hi = u.cfg.stages[u._stab_idx]["support_force"]
-    assert lo <= float(ex["support_force"][0, 0]) <= hi
-    # the demonstrations approach this stage with the spindle as the task file says, gripper closed
-    want_rpm = st["spindle_rpm"] if st.params.get("entry_spindle_on", False) else 0.0
-    assert float(ex["tool_mode"][0, 0]) == pytest.approx(want_rpm / 1000.0)
-    assert float(ex["tool_mode"][0, 1]) < 0.01
-    assert bool(u.get_info()["prompted"][0, st.index])
+    stages = [st for st in u.cfg.stages if st.kind in ("polish", "chamfer")]
+    assert {st.name for st in stages} <= set(DEMO_SPINDLE_AT_START)
+    for st in stages:
+        env.reset(seed=9401)
+        u.skip_to_stage(st.index)
+        ex = _extra(env)
+        assert lo <= float(ex["support_force"][0, 0]) <= hi, st.name
+        rpm = 1000.0 * float(ex["tool_mode"][0, 0])
+        assert (rpm == pytest.approx(st["spindle_rpm"])) if DEMO_SPINDLE_AT_START[st.name] else rpm == 0.0, st.name
+        assert float(ex["tool_mode"][0, 1]) < 0.01          # gripper closed on the pad
+        assert bool(u.get_info()["prompted"][0, st.index])
 
 
 def test_support_force_reads_the_pad_contact_and_nothing_else(env):

@@ -14,7 +14,8 @@ from srdp_bench.provenance import sha256_file
 from srdp_bench.train import main
 
 TINY = ["--model.down-dims", "16", "32", "--model.n-groups", "4", "--model.step-embed-dim", "16",
-        "--batch-size", "8", "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--log-every", "2"]
+        "--batch-size", "8", "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--log-every", "2",
+        "--position-targets", "world"]   # synthetic demos carry no TCP poses to be relative to
 
 
 @pytest.fixture(scope="module")

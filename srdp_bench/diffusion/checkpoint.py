@@ -33,6 +33,8 @@ import torch
 from srdp_bench.atomic_io import atomic_write_bytes
 from srdp_bench.policies import PolicyLoadError
 
+from .codec import ActionCodec
+
 FORMAT = "srdp-bench-policy"
 FORMAT_VERSION = 1
 REQUIRED_KEYS = ("format", "format_version", "policy", "kind", "model_config", "obs_shape", "action_dim",
@@ -111,7 +113,7 @@ def make_payload(policy: str, *, model_config: dict, obs_shape, action_dim: int,
     p = dict(format=FORMAT, format_version=FORMAT_VERSION, policy=policy, kind=kind, model_config=dict(model_config),
              method_config=dict(method_config or {}), extra_cond_dim=int(extra_cond_dim),
              obs_shape=[int(d) for d in obs_shape], action_dim=int(action_dim),
-             action_codec=dict(action_codec or {"raw_dim": int(action_dim), "rotvec_starts": []}),
+             action_codec=dict(action_codec or ActionCodec(int(action_dim)).state_dict()),
              normalizer={k: v.state_dict() for k, v in normalizers.items()},
              model=cast_state_dict(model_state, dtype), meta=dict(meta or {}))
     if train_state is not None:

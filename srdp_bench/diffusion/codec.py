@@ -17,6 +17,14 @@ sample of a two-valued target lands *near* a value, not on it; the scripted expe
 a hair above it would switch the tool on. The midpoint is where the demonstrations put the
 decision; the result is always one of the two values the expert used.
 
+Position targets can be encoded relative to where the arm is: ``relative`` maps the start of an
+xyz triplet of the env action (the left and right TCP targets at 0 and 3) to the index in the flat
+state observation where the matching TCP position starts (the task publishes its layout:
+``PolishingTaskEnv.state_layout``). Encoding subtracts that position in the *reference
+observation* (the last one the chunk is conditioned on), decoding adds it back, so the network
+learns "2 mm down from here" instead of a world coordinate that must be reproduced to a
+millimetre across a 0.3 m range. The env's action stays absolute; the conversion lives here.
+
 The encoded layout replaces each triplet in place by six numbers, so later indices shift by +3 per
 triplet before them: :meth:`ActionCodec.encoded_index` maps an env-action index (e.g. the force
 ``F`` at 14) to its index in the encoded action (20 with two triplets at 6 and 9). Hooks that work
@@ -91,14 +99,24 @@ def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, z], dim=-1)
 
 
+VERSION = 2   # 1: absolute world-frame position targets (before ``relative``); refused on load
+
+
 class ActionCodec:
-    """Encodes the axis-angle triplets starting at ``rotvec_starts`` as 6-D rotations (see module doc)."""
+    """Encodes the axis-angle triplets starting at ``rotvec_starts`` as 6-D rotations and the position
+    triplets in ``relative`` (action start -> observation index of the reference position) relative
+    to the reference observation (see module doc)."""
 
     def __init__(self, raw_dim: int, rotvec_starts: Sequence[int] = (),
-                 binary: dict[int, tuple[float, float]] | None = None):
+                 binary: dict[int, tuple[float, float]] | None = None, relative: dict[int, int] | None = None):
         starts = sorted(int(s) for s in rotvec_starts)
         if any(s < 0 or s + 3 > raw_dim for s in starts) or any(b - a < 3 for a, b in zip(starts, starts[1:])):
             raise ValueError(f"rotvec triplets at {starts} do not fit a {raw_dim}-d action without overlap")
+        self.relative = {int(a): int(o) for a, o in (relative or {}).items()}
+        for a, o in self.relative.items():
+            if a < 0 or a + 3 > raw_dim or o < 0 or any(s < a + 3 and a < s + 3 for s in starts):
+                raise ValueError(f"relative position triplet at {a} (observation index {o}) is outside the "
+                                 f"action or overlaps a rotation triplet")
         self.raw_dim, self.rotvec_starts = int(raw_dim), tuple(starts)
         self.encoded_dim = self.raw_dim + 3 * len(starts)
         self.binary: dict[int, tuple[float, float]] = {}
@@ -111,7 +129,8 @@ class ActionCodec:
             self.binary[i] = (float(off), float(on))
 
     @classmethod
-    def fit(cls, actions: torch.Tensor, rotvec_starts: Sequence[int] = (), binary_dims: Sequence[int] = ()) -> "ActionCodec":
+    def fit(cls, actions: torch.Tensor, rotvec_starts: Sequence[int] = (), binary_dims: Sequence[int] = (),
+            relative: dict[int, int] | None = None) -> "ActionCodec":
         """Codec for demo ``actions`` (N, A): each binary dimension's ``(off, on)`` is its (min, max) there.
 
         A binary dimension must take at least two values; values between them (the expert's gripper
@@ -124,7 +143,7 @@ class ActionCodec:
                 raise ValueError(f"action dimension {i} is constant in the demos ({vals.tolist()}); "
                                  f"it cannot be a binary dimension")
             binary[int(i)] = (float(vals[0]), float(vals[-1]))
-        return cls(actions.shape[-1], rotvec_starts, binary)
+        return cls(actions.shape[-1], rotvec_starts, binary, relative)
 
     def encoded_index(self, i: int) -> int:
         """Index in the encoded action of env-action dimension ``i`` (not inside a rotation triplet)."""
@@ -132,9 +151,27 @@ class ActionCodec:
             raise ValueError(f"action dimension {i} is part of a rotation triplet")
         return i + 3 * sum(1 for s in self.rotvec_starts if s < i)
 
-    def encode(self, a: torch.Tensor) -> torch.Tensor:
+    def _shift(self, a: torch.Tensor, ref_obs: torch.Tensor | None, sign: float) -> torch.Tensor:
+        """``a`` with each relative triplet moved by ``sign`` times its reference position; ``ref_obs``
+        is (..., D) for actions (..., A) or (..., T, A) (one reference for the whole chunk)."""
+        if not self.relative:
+            return a
+        if ref_obs is None:
+            raise ValueError("this codec encodes positions relative to the observation: pass ref_obs")
+        ref = ref_obs.to(a.dtype)
+        if ref.dim() == a.dim() - 1:
+            ref = ref.unsqueeze(-2)
+        out = a.clone()
+        for start, o in self.relative.items():
+            out[..., start:start + 3] = a[..., start:start + 3] + sign * ref[..., o:o + 3]
+        return out
+
+    def encode(self, a: torch.Tensor, ref_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Env actions (..., A) -> encoded (..., encoded_dim); ``ref_obs`` (..., D): the raw reference
+        observation, needed when positions are relative."""
         if a.shape[-1] != self.raw_dim:
             raise ValueError(f"expected {self.raw_dim}-d actions, got {a.shape[-1]}")
+        a = self._shift(a, ref_obs, -1.0)
         if not self.rotvec_starts:
             return a
         parts, prev = [], 0
@@ -144,7 +181,11 @@ class ActionCodec:
         parts.append(a[..., prev:])
         return torch.cat(parts, dim=-1)
 
-    def decode(self, e: torch.Tensor) -> torch.Tensor:
+    def decode(self, e: torch.Tensor, ref_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Encoded (..., encoded_dim) -> env actions (..., A); ``ref_obs`` as for :meth:`encode`."""
+        return self._shift(self._decode(e), ref_obs, +1.0)
+
+    def _decode(self, e: torch.Tensor) -> torch.Tensor:
         if e.shape[-1] != self.encoded_dim:
             raise ValueError(f"expected {self.encoded_dim}-d encoded actions, got {e.shape[-1]}")
         if self.binary:
@@ -167,10 +208,17 @@ class ActionCodec:
         return torch.cat(parts, dim=-1)
 
     def state_dict(self) -> dict:
-        return {"raw_dim": self.raw_dim, "rotvec_starts": list(self.rotvec_starts),
-                "binary": {str(i): [off, on] for i, (off, on) in sorted(self.binary.items())}}
+        return {"version": VERSION, "raw_dim": self.raw_dim, "rotvec_starts": list(self.rotvec_starts),
+                "binary": {str(i): [off, on] for i, (off, on) in sorted(self.binary.items())},
+                "relative": {str(a): o for a, o in sorted(self.relative.items())}}
 
     @classmethod
     def from_state_dict(cls, d: dict) -> "ActionCodec":
+        """Codec saved by :meth:`state_dict`; a version-1 codec (absolute world-frame targets, before
+        the relative codec) raises ValueError saying so."""
+        if int(d.get("version", 1)) != VERSION:
+            raise ValueError(f"action codec version {d.get('version', 1)} (absolute world-frame position targets); "
+                             f"this srdp-bench uses version {VERSION} (targets relative to the TCP): retrain")
         binary = {int(i): (float(v[0]), float(v[1])) for i, v in (d.get("binary") or {}).items()}
-        return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary)
+        relative = {int(a): int(o) for a, o in (d.get("relative") or {}).items()}
+        return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary, relative)

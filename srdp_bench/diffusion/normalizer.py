@@ -2,6 +2,11 @@
 
 ``y = 2 (x - min) / (max - min) - 1``. A dimension whose range is below ``eps`` (a constant in the
 data) maps to 0 and back to its constant, so it neither blows up nor carries noise.
+
+``fit(data, quantile=q)`` takes the bounds at the q and 1 - q quantiles instead of the extremes,
+so a few outlying values (a far approach target, a transient) do not stretch a dimension's range;
+``clamp=c`` limits normalised values to [-c, c], so an input far outside what the demonstrations
+show (a tilted body whose demonstrated range is 1e-5) cannot reach the network as -48.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ import torch
 class MinMaxNormalizer:
     """Affine map of each last-axis dimension of ``x`` to [-1, 1] from the data's min and max."""
 
-    def __init__(self, low: torch.Tensor, high: torch.Tensor, eps: float = 1e-6):
+    def __init__(self, low: torch.Tensor, high: torch.Tensor, eps: float = 1e-6, clamp: float | None = None):
         low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
         if low.shape != high.shape or low.dim() != 1:
             raise ValueError(f"low and high must be 1-D of one shape, got {tuple(low.shape)}, {tuple(high.shape)}")
@@ -20,18 +25,32 @@ class MinMaxNormalizer:
             raise ValueError("normaliser bounds must be finite")
         if (high < low).any():
             raise ValueError("normaliser high < low in some dimension")
+        if clamp is not None and not clamp > 0:
+            raise ValueError(f"clamp must be positive, got {clamp}")
         self.low, self.high, self.eps = low, high, float(eps)
+        self.clamp = None if clamp is None else float(clamp)
         span = high - low
         self._const = span < eps
         self._scale = torch.where(self._const, torch.zeros_like(span), 2.0 / span.clamp(min=eps))
 
     @classmethod
-    def fit(cls, data: torch.Tensor, eps: float = 1e-6) -> "MinMaxNormalizer":
-        """Bounds from ``data`` (..., D): min and max over every leading axis."""
+    def fit(cls, data: torch.Tensor, eps: float = 1e-6, *, quantile: float = 0.0, clamp: float | None = None,
+            exact_dims: tuple[int, ...] = ()) -> "MinMaxNormalizer":
+        """Bounds from ``data`` (..., D) over every leading axis: the ``quantile`` and 1 - ``quantile``
+        quantiles (0: min and max); ``exact_dims`` always take min and max (two-valued commands)."""
         flat = torch.as_tensor(data, dtype=torch.float32).reshape(-1, data.shape[-1])
         if not torch.isfinite(flat).all():
             raise ValueError("cannot fit a normaliser to non-finite data")
-        return cls(flat.min(0).values, flat.max(0).values, eps)
+        if not 0.0 <= quantile < 0.5:
+            raise ValueError(f"quantile must lie in [0, 0.5), got {quantile}")
+        low, high = flat.min(0).values, flat.max(0).values
+        if quantile > 0:
+            sample = flat[torch.linspace(0, len(flat) - 1, min(len(flat), 200_000)).long()].double()
+            q = torch.quantile(sample, torch.tensor([quantile, 1.0 - quantile], dtype=torch.float64), dim=0).float()
+            keep = torch.zeros(flat.shape[-1], dtype=torch.bool)
+            keep[list(exact_dims)] = True
+            low, high = torch.where(keep, low, q[0]), torch.where(keep, high, q[1])
+        return cls(low, high, eps, clamp)
 
     @property
     def dim(self) -> int:
@@ -40,6 +59,8 @@ class MinMaxNormalizer:
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         low, scale = self.low.to(x.device, x.dtype), self._scale.to(x.device, x.dtype)
         y = (x - low) * scale - 1.0
+        if self.clamp is not None:
+            y = y.clamp(-self.clamp, self.clamp)
         return torch.where(self._const.to(x.device), torch.zeros_like(y), y)
 
     def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
@@ -47,8 +68,8 @@ class MinMaxNormalizer:
         return (y + 1.0) * 0.5 * (high - low) + low
 
     def state_dict(self) -> dict:
-        return {"low": self.low.clone(), "high": self.high.clone(), "eps": self.eps}
+        return {"low": self.low.clone(), "high": self.high.clone(), "eps": self.eps, "clamp": self.clamp}
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "MinMaxNormalizer":
-        return cls(state["low"], state["high"], state.get("eps", 1e-6))
+        return cls(state["low"], state["high"], state.get("eps", 1e-6), state.get("clamp"))

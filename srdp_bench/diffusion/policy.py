@@ -150,7 +150,7 @@ class DiffusionPolicy(Policy):
         obs_n = self.normalizers["obs"].normalize(obs_hist.to(self.device, torch.float32))
         x = self.sample_chunk(obs_n, noise=noise)
         self.chunks += 1
-        return self.codec.decode(self.normalizers["action"].unnormalize(x))
+        return self.codec.decode(self.normalizers["action"].unnormalize(x), obs_hist[:, -1].to(self.device, torch.float32))
 
     def sample_chunk(self, obs_n: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
         """Normalised, encoded chunk ``(B, Tp, codec.encoded_dim)`` from the normalised history; subclasses

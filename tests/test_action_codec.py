@@ -1,0 +1,121 @@
+"""The shared action codec every learned method uses: position targets relative to the TCP in the
+observation, 6-D rotations, tool modes; robust, clamped normalisation; old checkpoints refused."""
+
+import pytest
+import torch
+
+from srdp_bench.diffusion.codec import ActionCodec, axis_angle_to_matrix
+from srdp_bench.diffusion.normalizer import MinMaxNormalizer
+from srdp_bench.policies import PolicyLoadError
+
+OBS_DIM, LEFT, RIGHT = 60, 34, 41     # where the TCP positions sit in this fake flat observation
+
+
+def _codec() -> ActionCodec:
+    return ActionCodec(18, (6, 9), {15: (0.0, 1.0), 16: (-1.0, 1.0), 17: (0.0, 1.0)}, {0: LEFT, 3: RIGHT})
+
+
+def _chunk(g, B=4, T=16):
+    a = torch.rand(B, T, 18, generator=g) * 0.6 - 0.3
+    a[..., 6:12] = (torch.rand(B, T, 6, generator=g) - 0.5) * 6.0      # rotations up to ~pi
+    a[..., 15:18] = torch.tensor([1.0, -1.0, 0.0])
+    obs = torch.randn(B, OBS_DIM, generator=g)
+    return a, obs
+
+
+def test_encode_then_decode_round_trips_positions_rotations_and_tool_modes():
+    g = torch.Generator().manual_seed(0)
+    codec = _codec()
+    a, obs = _chunk(g)
+    back = codec.decode(codec.encode(a, obs), obs)
+    assert torch.allclose(back[..., :6], a[..., :6], atol=1e-6)
+    assert torch.equal(back[..., 12:], a[..., 12:])
+    R, R_back = axis_angle_to_matrix(a[..., 6:12].reshape(-1, 3)), axis_angle_to_matrix(back[..., 6:12].reshape(-1, 3))
+    assert torch.allclose(R, R_back, atol=1e-5)
+
+
+def test_positions_are_encoded_relative_to_the_reference_tcp_for_the_whole_chunk():
+    g = torch.Generator().manual_seed(1)
+    codec = _codec()
+    a, obs = _chunk(g)
+    e = codec.encode(a, obs)
+    assert torch.allclose(e[..., 0:3], a[..., 0:3] - obs[:, None, LEFT:LEFT + 3])
+    assert torch.allclose(e[..., 3:6], a[..., 3:6] - obs[:, None, RIGHT:RIGHT + 3])
+    moved = obs.clone()
+    moved[:, LEFT:LEFT + 3] += 0.1                   # the same encoded chunk from 10 cm further on
+    assert torch.allclose(codec.decode(e, moved)[..., 0:3], a[..., 0:3] + 0.1, atol=1e-6)
+    with pytest.raises(ValueError, match="ref_obs"):
+        codec.encode(a)
+
+
+def test_codec_state_round_trips_and_a_version_1_codec_is_refused():
+    codec = _codec()
+    again = ActionCodec.from_state_dict(codec.state_dict())
+    assert again.relative == codec.relative and again.binary == codec.binary
+    old = {"raw_dim": 18, "rotvec_starts": [6, 9], "binary": {"15": [0.0, 1.0]}}   # before the relative codec
+    with pytest.raises(ValueError, match="version 1 .*absolute.*retrain"):
+        ActionCodec.from_state_dict(old)
+
+
+def test_a_checkpoint_trained_with_the_old_codec_is_refused_with_a_clear_message():
+    from srdp_bench.diffusion.policy import DiffusionPolicy
+    from srdp_bench.diffusion.checkpoint import make_payload
+    from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
+
+    cfg = DiffusionConfig(down_dims=(16, 32), n_groups=4, step_embed_dim=16)
+    codec = ActionCodec(18, (6, 9))
+    model = DiffusionModel(cfg, (OBS_DIM,), codec.encoded_dim)
+    norm = {"obs": MinMaxNormalizer(torch.zeros(OBS_DIM), torch.ones(OBS_DIM)),
+            "action": MinMaxNormalizer(torch.zeros(codec.encoded_dim), torch.ones(codec.encoded_dim))}
+    state = codec.state_dict()
+    state.pop("version")
+    state.pop("relative")                        # what a checkpoint of the absolute-target codec holds
+    payload = make_payload("dp", model_config=cfg.to_dict(), obs_shape=(OBS_DIM,), action_dim=18, normalizers=norm,
+                           model_state=model.state_dict(), action_codec=state, meta={})
+    with pytest.raises(PolicyLoadError) as err:
+        DiffusionPolicy.from_payload(payload, source="old.pt")
+    msg = str(err.value)
+    assert "old.pt" in msg and "codec version 1" in msg and "retrain" in msg and "\n" not in msg
+
+
+def test_normaliser_excludes_outliers_and_clamps_what_lies_beyond():
+    data = torch.cat([torch.linspace(0.0, 1.0, 1000), torch.tensor([50.0])]).unsqueeze(-1)
+    plain = MinMaxNormalizer.fit(data)
+    robust = MinMaxNormalizer.fit(data, quantile=0.005, clamp=1.5)
+    assert float(plain.high) == 50.0 and float(robust.high) < 1.01       # one far target does not stretch it
+    y = robust.normalize(torch.tensor([[0.5], [50.0], [-30.0]]))
+    assert y[0].abs().item() < 0.05 and y[1].item() == 1.5 and y[2].item() == -1.5
+    again = MinMaxNormalizer.from_state_dict(robust.state_dict())
+    assert again.clamp == 1.5 and torch.equal(again.normalize(torch.tensor([[50.0]])), torch.tensor([[1.5]]))
+
+
+def test_exact_dims_keep_both_demonstrated_values_of_a_rare_command():
+    data = torch.zeros(1000, 2)
+    data[:3, 1] = 1.0                                # a tool switched on in 0.3% of the steps
+    n = MinMaxNormalizer.fit(data, quantile=0.005, exact_dims=(1,))
+    assert float(n.high[1]) == 1.0
+    assert float(MinMaxNormalizer.fit(data, quantile=0.005).high[1]) == 0.0
+
+
+def test_the_task_publishes_where_the_tcp_positions_sit_in_the_flat_state():
+    from srdp_bench.evaluation.runner import make_task_env
+
+    env = make_task_env("coating")
+    obs, _ = env.reset(seed=9601)
+    layout = env.unwrapped.state_layout()
+    lo, hi = layout["extra/left_tcp_pose"]
+    assert torch.allclose(obs[0, lo:lo + 3], env.unwrapped.left.tcp.pose.p[0])
+    lo, hi = layout["extra/right_tcp_pose"]
+    assert torch.allclose(obs[0, lo:lo + 3], env.unwrapped.right.tcp_pose.p[0])
+    assert max(stop for _, stop in layout.values()) == obs.shape[-1]
+    env.close()
+
+
+def test_training_on_demos_without_the_tasks_observation_layout_says_to_regenerate_them(tmp_path):
+    from srdp_bench.dataset import write_synthetic_demos
+    from srdp_bench.training import Run, TrainConfig, get_trainer
+
+    demos = write_synthetic_demos(tmp_path / "coating_expert.h5", lengths=(8, 9), obs_dim=6, action_dim=18)
+    cfg = TrainConfig(task="coating", demos=(demos,), out=tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="6 values, the coating task's state 115: regenerate the demos"):
+        Run(cfg, get_trainer("dp"), log=lambda *_: None)
