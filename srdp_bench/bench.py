@@ -434,7 +434,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     # One env on the CPU backend: intra-op threads only add overhead to its many tiny tensor ops
     # (same setting for both envs, and the same as the eval and demos CLIs).
     torch.set_num_threads(1)
-    run(cfg)
+    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError
+
+    try:
+        run(cfg)
+    except (PolicyLoadError, UnknownPolicyError) as e:   # e.g. a checkpoint that does not fit the task
+        print(f"srdp_bench.bench: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -109,12 +109,12 @@ def test_prompting_puts_the_env_at_the_stage_entry_state(env, stage):
     for _ in range(20):
         obs, _, _, _, info = env.step(_hold_action(u, grip=1.0 if stage == 4 else -1.0))
     assert bool(info["prompted"][0, stage]) and int(info["stage"][0]) == stage
-    if stage == 1:   # spindle hovering over the square hole's band, running at the preset speed
+    if stage == 1:   # spindle hovering over the square hole's band, stopped as in the demonstrations
         face = u.to_cabin(u.disc_face())
         uv, height = srdp_bench.tasks.cabin_scene.surface_coords(face, u.cfg["panel"]["radius"])
         assert 0.02 < float(height[0]) < 0.06
         assert 0.0 < float(u.regions["square"].geometry.edge_distance(uv)[0]) < 0.03
-        assert rpm_at_entry == pytest.approx(u.cfg.stages[1]["spindle_rpm"])
+        assert rpm_at_entry == 0.0
     elif stage == 3:  # open gripper above the vacuum handle
         gap = u.left.tcp.pose.p[0] - u.vacuum.pose.p[0]
         assert abs(float(gap[0])) < 0.01 and abs(float(gap[1])) < 0.01 and 0.15 < float(gap[2]) < 0.25

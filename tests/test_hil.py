@@ -19,7 +19,8 @@ from srdp_bench.baselines.hil import HILModel, HILPolicy, HILTrainConfig, StageS
 S = 5  # the coating task's stages
 TINY_ARGS = ["--model.down-dims", "16", "32", "--model.n-groups", "4", "--model.step-embed-dim", "16",
              "--batch-size", "16", "--warmup-steps", "2", "--num-threads", "1", "--no-progress", "--log-every", "2",
-             "--stage-history", "6", "--ship-dtype", "float32"]
+             "--stage-history", "6", "--ship-dtype", "float32",
+             "--position-targets", "world"]   # synthetic demos carry no TCP poses to be relative to
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -126,3 +126,19 @@ def test_periodic_evaluation_goes_through_the_harness(demos, tmp_path, monkeypat
     evals = json.loads((out / "summary.json").read_text())["evals"]
     assert [e["step"] for e in evals] == [5, 10]
     assert evals[0]["scalars"]["success/a"] == 1.0 and evals[0]["scalars"]["workflow_success"] == 0.5
+
+
+def test_learning_curves_read_a_runs_evaluations_and_name_a_folder_that_is_not_one(tmp_path, capsys):
+    from srdp_bench import learning_curves
+
+    run = tmp_path / "run"
+    run.mkdir()
+    evals = [{"step": s, "epoch": e, "seeds": [9001, 9002],
+              "scalars": {"success/a": v, "success/b": 0.0, "success/average": v / 2, "transition/average": v}}
+             for s, e, v in ((100, 1, 0.0), (200, 2, 0.5))]
+    (run / "summary.json").write_text(json.dumps({"policy": "dp", "task": "coating", "evals": evals}))
+    assert learning_curves.main([str(run), "--out", str(tmp_path / "c.png")]) == 0
+    text = capsys.readouterr().out
+    assert "| 200 | 2 | 0.25 | 0.50 | 0.50 | 0.00 |" in text and (tmp_path / "c.png").stat().st_size > 1000
+    assert learning_curves.main([str(tmp_path)]) == 2
+    assert "not a training run folder" in capsys.readouterr().err

@@ -1,0 +1,107 @@
+"""``python -m srdp_bench.learning_curves RUN_DIR [RUN_DIR ...] --out FIG.png``: success against steps.
+
+Reads each training run's periodic evaluations (``--eval-every-epochs``: ``summary.json`` when the
+run has finished, else the resumable ``last.pt``) and plots, per run, the average stage success,
+the average transition success and each stage's success against optimizer steps. It prints the
+same numbers as a Markdown table, for docs/training.md.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+
+def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
+    """(label "policy/task", the run's evaluation records) from ``summary.json`` or ``last.pt``."""
+    summary = run_dir / "summary.json"
+    if summary.is_file():
+        s = json.loads(summary.read_text())
+        return f"{s['policy']}/{s['task']}", list(s.get("evals") or [])
+    last = run_dir / "last.pt"
+    if not last.is_file():
+        raise FileNotFoundError(f"{run_dir}: no summary.json or last.pt (not a training run folder)")
+    import torch
+
+    p = torch.load(last, map_location="cpu", weights_only=False)
+    cfg = p["meta"]["train_config"]
+    return f"{cfg['policy']}/{cfg['task']}", list(p["train_state"]["eval_history"])
+
+
+def table(label: str, evals: list[dict]) -> str:
+    """Markdown rows: step, epoch, average success, average transition, each stage's success."""
+    if not evals:
+        return f"{label}: no evaluations yet\n"
+    stages = [k[len("success/"):] for k in evals[0]["scalars"] if k.startswith("success/") and k != "success/average"]
+    head = "| step | epoch | avg success | avg transition | " + " | ".join(stages) + " |"
+    lines = [f"**{label}** (seeds {evals[0]['seeds'][0]}-{evals[0]['seeds'][-1]})", "", head,
+             "|" + "---|" * (4 + len(stages))]
+    for e in evals:
+        sc = e["scalars"]
+        cells = [f"{sc[f'success/{st}']:.2f}" for st in stages]
+        lines.append(f"| {e['step']} | {e['epoch']} | {sc['success/average']:.2f} | {sc['transition/average']:.2f} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(runs: list[tuple[str, list[dict]]], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 3.8), squeeze=False)
+    for ax, (label, evals) in zip(axes[0], runs):
+        steps = [e["step"] for e in evals]
+        for key, style in (("success/average", "k-o"), ("transition/average", "k--s")):
+            ax.plot(steps, [e["scalars"][key] for e in evals], style, label=key.replace("/", " "), lw=2)
+        for key in (evals[0]["scalars"] if evals else {}):
+            if key.startswith("success/") and key != "success/average":
+                ax.plot(steps, [e["scalars"][key] for e in evals], ".-", alpha=0.6, label=key[len("success/"):])
+        ax.set_title(label)
+        ax.set_xlabel("optimizer steps")
+        ax.set_ylabel("success on the evaluation seeds")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    from srdp_bench.atomic_io import atomic_write_bytes
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())
+
+
+@dataclass
+class CurvesConfig:
+    """Plot success against training steps from training run folders."""
+
+    runs: tyro.conf.Positional[tuple[Path, ...]]
+    """training run folders (--out of python -m srdp_bench.train)"""
+    out: Path | None = None
+    """PNG to write (default: print the tables only)"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = tyro.cli(CurvesConfig, args=argv, prog="python -m srdp_bench.learning_curves")
+    try:
+        runs = [eval_history(Path(r)) for r in cfg.runs]
+    except (FileNotFoundError, KeyError) as exc:
+        print(f"srdp_bench.learning_curves: {exc}", file=sys.stderr)
+        return 2
+    for label, evals in runs:
+        print(table(label, evals))
+    if cfg.out is not None:
+        plot(runs, cfg.out)
+        print(f"wrote {cfg.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
