@@ -222,9 +222,10 @@ class MethodTrainer:
         relative = {}
         if cfg.position_targets == "tcp":
             layout = task_state_layout(cfg.task)
-            if ds.obs_dim != max(stop for _, stop in layout.values()):
+            state_dim = max(stop for _, stop in layout.values())
+            if ds.obs_dim != state_dim:
                 raise ValueError(f"the demos' observations have {ds.obs_dim} values, the {cfg.task} task's state "
-                                 f"{max(stop for _, stop in layout.values())}: regenerate the demos")
+                                 f"{state_dim}: regenerate the demos")
             relative = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
         return ActionCodec.fit(ds.actions, cfg.rotvec_starts, cfg.binary_dims, relative)
 

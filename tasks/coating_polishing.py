@@ -14,7 +14,8 @@ vacuum_grasping, vacuum_cleaning. See the stage table in the data file for every
 Action: flat Box (18,), layout and controller in ``tasks/process_controller.py``:
     [p_left(3), p_right(3), r_left(3), r_right(3), omega rpm, v m/s, F N, u_spindle, u_grip, u_vacuum]
     p_* are TCP position targets (world, m); r_* TCP orientation targets (world, axis-angle). The
-    right target is the disc-face point; in process mode the head is pressed past it to reach F.
+    right target is the disc-face point; in process mode the arm places the contact flange at
+    mid-stroke past it and the flange presses with F.
 Observation (state modes): both arms' qpos/qvel, both TCP poses (world, [p, q wxyz]), the measured
 normal contact force f_t (N), the tool mode m_t = [spindle rpm / 1000, gripper opening (m),
 vacuum on], what a real cell senses besides (``support_force``, ``surface_finish``; see

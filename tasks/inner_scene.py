@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 
 import sapien
+
+from srdp_bench.atomic_io import atomic_write_text
 
 from .robots import cache_dir, render_device_available
 from .scene_common import add_vertical_mount_link
@@ -181,8 +182,6 @@ def _locator_leg(section, axis: int, side: int, inner: float, span: tuple[float,
     text = "".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in verts)
     text += "".join("f " + " ".join(str(i) for i in f) + "\n" for f in faces)
     path = cache_dir() / f"locator_{hashlib.sha1(text.encode()).hexdigest()[:16]}.obj"
-    if not path.exists():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+    if not path.exists():                    # the name is a content hash
+        atomic_write_text(path, text)
     return path

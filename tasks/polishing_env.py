@@ -212,21 +212,20 @@ class PolishingTaskEnv(BaseEnv):
             rest = torch.as_tensor(agent.keyframes["rest"].qpos, dtype=torch.float32, device=d).repeat(n, 1)
             rest[:, :7] = arm
             agent.reset(rest)
-        self._press_set = False
-        self._set_press_mode(torch.zeros(self.num_envs, dtype=torch.bool, device=d))
+        self._set_press_mode(torch.zeros(self.num_envs, dtype=torch.bool, device=d), force=True)
 
-    def _set_press_mode(self, on: torch.Tensor) -> None:
+    def _set_press_mode(self, on: torch.Tensor, force: bool = False) -> None:
         """Gripper arm joint drives for the next step: the ``[press]`` joint impedance where ``on``
         (N,) (its TCP at the support pad), the stiff position gains elsewhere.
 
         A torque-controlled arm presses a support in impedance mode: soft enough that the press
         force changes by about a newton per millimetre of target error, damped enough that the
-        contact still holds the workpiece against the mount's vibration. Changed only on a switch.
+        contact still holds the workpiece against the mount's vibration. Changed only on a switch,
+        or always with ``force`` (the joints' gains are unknown after a reset or a state restore).
         """
-        if bool((on == self.press_mode).all()) and self._press_set:
+        if bool((on == self.press_mode).all()) and not force:
             return
         self.press_mode = on.clone()
-        self._press_set = True
         pr = self.cfg["press"]
         arm = self.left
         gains = ((pr["joint_stiffness"], pr["joint_damping"]) if bool(on.any())
@@ -340,10 +339,15 @@ class PolishingTaskEnv(BaseEnv):
         self._after_control(a)
         return a
 
-    def _apply_flange(self) -> None:
+    def _apply_flange(self, force: bool = False) -> None:
         """Spindle head drive after a controller step: the contact flange holding the commanded
-        force in process mode, the passive spring otherwise (all envs share the mode on GPU)."""
-        self.right.set_head_drive(bool(self.controller.process_mode.any()), self.controller.head_target())
+        force in process mode, the passive spring otherwise (all envs share the mode on GPU);
+        ``force`` re-applies the drive gains even without a mode switch."""
+        self.right.set_head_drive(bool(self.controller.process_mode.any()), self.controller.head_target(), force)
+
+    def _support_vector(self, forces: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(N, 3) N: the contact force on the gripper arm from the workpiece (the ``support_*`` pairs)."""
+        return sum(f for k, f in forces.items() if k.startswith("support_"))
 
     def _init_refs(self):
         need = ~self.ref_ready
@@ -427,8 +431,7 @@ class PolishingTaskEnv(BaseEnv):
         touching = (height < tool["contact_gap"]) & (self.force_meas > TOUCH_FORCE)
         spinning = rpm > SPINDLE_ON_RPM
         # left support on the pad
-        sup = sum(f for k, f in forces.items() if k.startswith("support_"))
-        self.support_force = torch.linalg.norm(sup, dim=-1)
+        self.support_force = torch.linalg.norm(self._support_vector(forces), dim=-1)
         near_pad = torch.linalg.norm(self.to_local(self.left.tcp.pose.p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
         holding = near_pad & (self.support_force > 1.0)
         self._set_press_mode(near_pad)
@@ -623,8 +626,7 @@ class PolishingTaskEnv(BaseEnv):
                 self.contacts.clear()
             self.scene.step()
             self.contacts.accumulate()
-        forces = self.contacts.read()
-        self.support_force = torch.linalg.norm(sum(f for k, f in forces.items() if k.startswith("support_")), dim=-1)
+        self.support_force = torch.linalg.norm(self._support_vector(self.contacts.read()), dim=-1)
         self._sim_version += 1
         self._frame_cache = None
 
@@ -809,10 +811,8 @@ class PolishingTaskEnv(BaseEnv):
                 setattr(self, k, v.clone())
         for owner, tensors in restored.items():
             self._state_owner(owner).load_state_tensors(tensors)
-        self._press_set = False               # drive gains follow the restored press and flange modes
-        self._set_press_mode(self.press_mode.clone())
-        self.right._flange_on = not bool(self.controller.process_mode.any())
-        self._apply_flange()
+        self._set_press_mode(self.press_mode.clone(), force=True)   # drive gains follow the restored modes
+        self._apply_flange(force=True)
 
     def _lookup(self, key: str) -> torch.Tensor:
         owner, _, attr = key.partition(".")

@@ -445,15 +445,15 @@ class SrdpPandaSpindle(BaseAgent):
 
     def reset(self, init_qpos: torch.Tensor = None):
         super().reset(init_qpos)
-        self._flange_on = True
-        self.set_head_drive(False)
+        self.set_head_drive(False, force=True)
 
-    def set_head_drive(self, flange: bool, target: torch.Tensor | None = None) -> None:
-        """Head joint drive: the contact flange (``stiffness`` N/m toward ``target`` (N,) m, set by the
-        env in process mode) when ``flange``, else the passive spring about the end stop."""
+    def set_head_drive(self, flange: bool, target: torch.Tensor | None = None, force: bool = False) -> None:
+        """Head joint drive: the contact flange (``flange_stiffness`` N/m toward ``target`` (N,) m, set by
+        the env in process mode) when ``flange``, else the passive spring about the end stop. The gains
+        change on a switch, or always with ``force`` (after a reset or a state restore)."""
         if flange:
             self.head_joint.set_drive_target(target if self.scene.gpu_sim_enabled else float(target[0]))
-        if flange != self._flange_on:
+        if flange != self._flange_on or force:
             self._flange_on = flange
             k = self.flange_stiffness if flange else HEAD_STIFFNESS
             self.head_joint.set_drive_properties(k, HEAD_DAMPING)

@@ -27,17 +27,9 @@ from srdp_bench.eval import main as eval_main
 from srdp_bench.evaluation import rows as R
 from srdp_bench.policies import register_policy
 from srdp_bench.train import main as train_main
+from test_eval_cli import PROTO   # the tests' protocol file: paper = 2 x 2 coating episodes of 10 steps
 from test_leaderboard import make_run
 
-PROTO = """
-version = "bad-inputs-1"
-[protocol.paper]
-groups = 2
-trials = 2
-[protocol.paper.task.coating]
-max_episode_steps = 10
-seeds = [[901, 902], [903, 904]]
-"""
 ATTEMPTS: dict[int, int] = {}
 
 
