@@ -9,6 +9,14 @@ actions, env_states, success, fail per ``traj_<k>``) and adds to every trajector
 * ``process`` (T+1, K) float32: the process signals, columns named by the dataset's
   ``names`` attribute and ``json["process_signals"]`` (N, m/s, rpm, N, m).
 
+The JSON also says what the actions are: ``action_layout`` names each of the 18 action values
+(``index``, ``name``, ``unit``, ``frame``, ``meaning``, and the env's ``low``/``high`` bounds; see
+:func:`action_layout`), ``control_freq`` the rate at which they are applied (Hz) and
+``action_note`` how: the actions are process commands (TCP targets, force, feed, spindle, tool
+modes) that the task's own process controller and IK execute on top of the arms'
+``pd_joint_pos`` controllers, which is the ``control_mode`` the episodes report. They cannot be
+converted to ManiSkill's other control modes (the env accepts ``pd_joint_pos`` only).
+
 The JSON's ``env_info.env_id`` is module-qualified (``srdp_bench.tasks:CoatingPolishing-v1``) so
 ``python -m mani_skill.trajectory.replay_trajectory --traj-path DIR/<task>_expert.h5 --use-env-states``
 finds the env. The ``.h5`` carries the same id and the task version as root attributes
@@ -35,10 +43,45 @@ from tqdm import tqdm
 
 from srdp_bench.atomic_io import FolderError, check_writable_folder
 from srdp_bench.tasks import TASK_ENV_IDS, make_expert
+from srdp_bench.tasks.process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, I_VACUUM,
+                                                 SL_P_LEFT, SL_P_RIGHT, SL_R_LEFT, SL_R_RIGHT)
 
 PROCESS_SIGNALS = ("force", "feed", "spindle_rpm", "support_force", "vibration")
 PROCESS_UNITS = ("N", "m/s", "rpm", "N", "m")
 ENV_MODULE = "srdp_bench.tasks"
+ACTION_NOTE = ("The actions are the task's 18-D process commands (action_layout), not joint targets: the "
+               "task's process controller (tasks/process_controller.py: rate limits, feed-limited tangential "
+               "motion, force through the contact flange plus an admittance correction, spindle lag, tool-mode "
+               "thresholds) and the env's own IK turn them into joint targets for the arms' pd_joint_pos "
+               "controllers, which is the control_mode the episodes report. The env accepts no other control "
+               "mode, so the demonstrations cannot be converted to ManiSkill's other control modes.")
+
+
+def action_layout() -> list[dict]:
+    """What each of the 18 values of the flat action is: ``index``, ``name``, ``unit``, ``frame`` and
+    ``meaning``, built on the task's own index constants (``tasks/process_controller.py``)."""
+    rows: dict[int, dict] = {}
+
+    def put(sl, name, unit, frame, meaning):
+        idx = range(sl.start, sl.stop) if isinstance(sl, slice) else [sl]
+        for k, i in enumerate(idx):
+            rows[i] = dict(index=i, name=f"{name}.{'xyz'[k]}" if isinstance(sl, slice) else name,
+                           unit=unit, frame=frame, meaning=meaning)
+
+    put(SL_P_LEFT, "p_left", "m", "world", "gripper-arm TCP position target")
+    put(SL_P_RIGHT, "p_right", "m", "world", "spindle-arm TCP position target (the disc-face point)")
+    put(SL_R_LEFT, "r_left", "rad", "world", "gripper-arm TCP orientation target, axis-angle of the TCP frame in world")
+    put(SL_R_RIGHT, "r_right", "rad", "world", "spindle-arm TCP orientation target, axis-angle of the TCP frame in world")
+    put(I_OMEGA, "omega", "rpm", "-", "spindle speed command (followed with a lag while u_spindle is on)")
+    put(I_FEED, "v", "m/s", "tool tangent plane", "feed: speed limit of the disc's motion across the tool axis in "
+        "process mode (spindle on and F >= 0.5 N)")
+    put(I_FORCE, "F", "N", "tool axis", "normal contact force command, pressed by the contact flange in process mode")
+    put(I_SPINDLE, "u_spindle", "1", "-", "spindle on when > 0")
+    put(I_GRIP, "u_grip", "1", "-", "gripper closes when > 0, opens otherwise")
+    put(I_VACUUM, "u_vacuum", "1", "-", "vacuum on when > 0")
+    if sorted(rows) != list(range(ACTION_DIM)):
+        raise RuntimeError(f"action layout covers {sorted(rows)}, the action has {ACTION_DIM} values")
+    return [rows[i] for i in range(ACTION_DIM)]
 
 
 @dataclass
@@ -120,7 +163,11 @@ def record(cfg: DemoConfig) -> Path:
         bar.close()
         env.close()
     tmp_h5, tmp_json = cfg.out / f"{tmp_name}.h5", cfg.out / f"{tmp_name}.json"
-    _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version)
+    space = env.unwrapped.single_action_space
+    layout = [dict(row, low=float(lo), high=float(hi)) for row, lo, hi in zip(action_layout(), space.low, space.high)]
+    _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version,
+                actions=dict(action_layout=layout, control_freq=int(env.unwrapped.cfg.control_freq),
+                             action_note=ACTION_NOTE))
     packed = cfg.out / f"{tmp_name}.packed.h5"
     _compressed_copy(tmp_h5, packed)
     tmp_h5.unlink()
@@ -151,7 +198,8 @@ def _compressed_copy(src: Path, dst: Path) -> None:
         copy(fs, fd)
 
 
-def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: list[str], task_version: str) -> None:
+def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: list[str], task_version: str,
+                actions: dict | None = None) -> None:
     meta = json.loads(json_path.read_text())
     with h5py.File(h5_path, "a") as f:
         for k, (ep, row) in enumerate(zip(meta["episodes"], saved)):
@@ -171,7 +219,7 @@ def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: 
         f.attrs["env_id"] = meta["env_info"]["env_id"]
         f.attrs["task_version"] = task_version
     meta.update(stage_names=stage_names, process_signals=dict(zip(PROCESS_SIGNALS, PROCESS_UNITS)),
-                task_version=task_version, labels_aligned_with="obs")
+                task_version=task_version, labels_aligned_with="obs", **(actions or {}))
     json_path.write_text(json.dumps(meta, indent=2) + "\n")
 
 
@@ -190,11 +238,16 @@ def main(cfg: DemoConfig) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def cli(argv: list[str] | None = None) -> int:
+    """``python -m srdp_bench.demos`` and the ``srdp-demos`` console script."""
     torch.set_num_threads(1)
     try:
-        config = tyro.cli(DemoConfig)
+        config = tyro.cli(DemoConfig, args=argv)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(main(config))
+        return 2
+    return main(config)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

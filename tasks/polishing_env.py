@@ -13,6 +13,29 @@ every task shares:
 * the stage tracker, info, observations, prompting entry states for process stages, and the task
   state saved in ``get_state_dict`` for replay.
 
+Action: one flat Box (18,), the paper's a_t, applied at ``control_freq`` (20 Hz); bounds in the
+task file's ``[action]`` section, indices in ``tasks/process_controller.py``:
+
+    index  name                      unit  frame               meaning
+    0:3    p_left.x, .y, .z          m     world               gripper-arm TCP position target
+    3:6    p_right.x, .y, .z         m     world               spindle-arm TCP position target (disc-face point)
+    6:9    r_left.x, .y, .z          rad   world               gripper-arm TCP orientation target (axis-angle)
+    9:12   r_right.x, .y, .z         rad   world               spindle-arm TCP orientation target (axis-angle)
+    12     omega                     rpm   -                   spindle speed command (lagged)
+    13     v                         m/s   tool tangent plane  feed: speed limit across the tool axis in process mode
+    14     F                         N     tool axis           normal force command (contact flange, process mode)
+    15     u_spindle                 1     -                   spindle on when > 0
+    16     u_grip                    1     -                   gripper closes when > 0
+    17     u_vacuum                  1     -                   vacuum on when > 0
+
+These are process commands, not joint targets. The process controller (rate limits, feed-limited
+tangential motion, force through the contact flange plus an admittance correction, spindle lag,
+tool-mode thresholds) and the env's own IK (``tasks/arm_ik.py``) turn them into joint targets for
+the arms' ``pd_joint_pos`` controllers. That is the ``control_mode`` ManiSkill reports, and the
+only one the env accepts, so recorded demonstrations cannot be converted to another control mode.
+Process mode = spindle on and F >= 0.5 N. The demos CLI records this layout in its JSON
+(``action_layout``, ``control_freq``, ``action_note``; ``srdp_bench.demos.action_layout``).
+
 Frames: "local" = the workpiece link's frame (``self.workpiece_link``), world z up, m.
 Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (bodies, regions,
 ``mount``/``mount_joint``/``workpiece_link``), ``_place_objects``, ``_contact_pairs``, ``_locate``,
