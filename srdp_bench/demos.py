@@ -164,7 +164,8 @@ def record(cfg: DemoConfig) -> Path:
         env.close()
     tmp_h5, tmp_json = cfg.out / f"{tmp_name}.h5", cfg.out / f"{tmp_name}.json"
     space = env.unwrapped.single_action_space
-    layout = [dict(row, low=float(lo), high=float(hi)) for row, lo, hi in zip(action_layout(), space.low, space.high)]
+    layout = [dict(row, low=float(f"{lo:.7g}"), high=float(f"{hi:.7g}"))    # float32 bounds, as written in the task file
+              for row, lo, hi in zip(action_layout(), space.low, space.high)]
     _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version,
                 actions=dict(action_layout=layout, control_freq=int(env.unwrapped.cfg.control_freq),
                              action_note=ACTION_NOTE))

@@ -194,6 +194,7 @@ def test_recorded_demos_carry_the_action_layout_and_export_with_it(tmp_path):
     layout = meta["action_layout"]
     assert len(layout) == 18 and layout[14]["name"] == "F" and layout[14]["unit"] == "N"
     assert layout[14]["low"] == 0.0 and layout[14]["high"] == 40.0        # tasks/data/coating.toml [action]
+    assert layout[13]["high"] == 0.08 and layout[0]["low"] == -0.6         # as written there, not float32 digits
     assert meta["control_freq"] == 20 and "pd_joint_pos" in meta["action_note"]
     assert meta["episodes"][0]["control_mode"]["srdp_panda_gripper-0"] == "pd_joint_pos"
     out = tmp_path / "lerobot"
