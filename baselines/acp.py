@@ -29,7 +29,7 @@ the policy gets the env, else the task file's ``[action] force_max`` saved at tr
 Checkpoint: ``payload["action_dim"]`` is 21; ``method_config`` holds the stiffness rule,
 ``env_action_dim`` (18, what :func:`~srdp_bench.diffusion.policy.check_env_compat` checks) and
 ``force_max``. ``--checkpoint PATH`` or the shipped ``srdp_bench/data/checkpoints/acp_<task>.pt``
-(``python -m srdp_bench.train --policy acp --task <task>``; inner needs ``--binary-dims 15 16``).
+(``python -m srdp_bench.train --policy acp --task <task>``).
 """
 
 from __future__ import annotations

@@ -11,8 +11,7 @@ Two levels, trained jointly on the scripted-expert demonstrations:
   s, each with exactly DP's network (``cfg.model``), no stage conditioning inside, no process
   constraints. Denoiser s is trained only on windows whose stage label at step t is s.
 
-Training (:class:`HILTrainer`, ``python -m srdp_bench.train --policy hil --task coating``; the inner
-task needs ``--binary-dims 15 16`` as DP does)::
+Training (:class:`HILTrainer`, ``python -m srdp_bench.train --policy hil --task coating``)::
 
     L = sum_s (n_s / n) L_diff^s(eps | obs)  +  lambda_sel CE(selector(O_t, prev), y_t)
 

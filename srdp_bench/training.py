@@ -55,6 +55,7 @@ SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": t
 POSITION_TARGETS = ("tcp", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
 TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
+TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
 NORMALIZER_FIT_WINDOWS = 20000   # windows the action normaliser is fitted on (evenly spaced)
 
 
@@ -92,8 +93,9 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     rotvec_starts: tuple[int, ...] = (6, 9)
     """env-action indices where axis-angle triplets start; the model sees them as 6-D rotations"""
-    binary_dims: tuple[int, ...] = (15, 16, 17)
-    """two-valued env-action dims (tool modes); decoded samples snap to the demonstrated values"""
+    binary_dims: tuple[int, ...] | None = None
+    """two-valued env-action dims; decoded samples snap to the demonstrated values (default: the tool
+    modes 15, 16, 17 that take two values in the demos; the inner task's vacuum is constant)"""
     position_targets: str = "tcp"
     """tcp: position targets relative to the arm's current TCP (from the observation); world: absolute"""
     norm_quantile: float = 0.005
@@ -227,7 +229,10 @@ class MethodTrainer:
                 raise ValueError(f"the demos' observations have {ds.obs_dim} values, the {cfg.task} task's state "
                                  f"{state_dim}: regenerate the demos")
             relative = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
-        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, cfg.binary_dims, relative)
+        binary = cfg.binary_dims
+        if binary is None:
+            binary = tuple(i for i in TOOL_MODE_DIMS if torch.unique(ds.actions[:, i]).numel() >= 2)
+        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative)
 
     def fit_normalizers(self, cfg: TrainConfig, ds: DemoDataset, codec: ActionCodec) -> dict[str, MinMaxNormalizer]:
         """Observation and (encoded) action bounds at ``norm_quantile``; binary commands keep their two

@@ -119,3 +119,20 @@ def test_training_on_demos_without_the_tasks_observation_layout_says_to_regenera
     cfg = TrainConfig(task="coating", demos=(demos,), out=tmp_path / "run", progress=False)
     with pytest.raises(ValueError, match="6 values, the coating task's state 115: regenerate the demos"):
         Run(cfg, get_trainer("dp"), log=lambda *_: None)
+
+
+def test_by_default_a_tool_mode_the_demos_hold_constant_is_not_a_binary_dimension():
+    """The inner task never uses the vacuum (u_vacuum is 0 throughout): training must not need a flag."""
+    from types import SimpleNamespace
+
+    from srdp_bench.training import TrainConfig, get_trainer
+
+    actions = torch.zeros(6, 18)
+    actions[:, 15] = torch.tensor([0.0, 1, 0, 1, 1, 0])
+    actions[:, 16] = torch.tensor([-1.0, 0, 1, 1, -1, 0])
+    demos = SimpleNamespace(actions=actions)
+    trainer = get_trainer("dp")
+    codec = trainer.codec(TrainConfig(task="inner", position_targets="world"), demos)
+    assert codec.binary == {15: (0.0, 1.0), 16: (-1.0, 1.0)}
+    with pytest.raises(ValueError, match="dimension 17 is constant"):
+        trainer.codec(TrainConfig(task="inner", position_targets="world", binary_dims=(15, 16, 17)), demos)
