@@ -24,7 +24,7 @@ import tyro  # noqa: E402
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from srdp_bench.training import available_trainers, get_trainer, train
+    from srdp_bench.training import MissingExtraError, available_trainers, get_trainer, train
 
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)
@@ -52,6 +52,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:  # our own FileExistsError/FileNotFoundError, or a folder that cannot be written
         print(f"srdp_bench.train: {f'{e.filename}: {e.strerror}' if e.filename else e}", file=sys.stderr)
         return 2
+    except MissingExtraError as e:
+        print(f"srdp_bench.train: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -59,6 +59,10 @@ TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresh
 NORMALIZER_FIT_WINDOWS = 20000   # windows the action normaliser is fitted on (evenly spaced)
 
 
+class MissingExtraError(RuntimeError):
+    """An optional dependency the command needs is not installed (the message says which extra)."""
+
+
 def task_env_ids() -> dict[str, str]:
     from srdp_bench.tasks import TASK_ENV_IDS
     return dict(TASK_ENV_IDS)
@@ -564,7 +568,11 @@ def eval_scalars(rows: list[dict]) -> dict[str, float]:
 
 def train(cfg: TrainConfig, trainer: MethodTrainer | None = None, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) training as ``cfg`` says; returns the summary written to ``<out>/summary.json``."""
-    from torch.utils.tensorboard import SummaryWriter
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:  # the core install leaves tensorboard to the `train` extra
+        raise MissingExtraError("training logs to tensorboard, which is not installed: "
+                           "pip install 'srdp-bench[train]'") from exc
     from tqdm import tqdm
 
     out = cfg.out_dir

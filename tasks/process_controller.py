@@ -1,6 +1,6 @@
 """The process controller: turns the paper's flat action a_t into EE pose targets for two arms.
 
-Action layout (N, 16), world frame, SI units:
+Action layout (N, 18), world frame, SI units:
     [0:3] p_left  (m)      [3:6] p_right (m)      [6:9] r_left (axis-angle, rad)   [9:12] r_right
     [12] omega (rpm)       [13] v feed (m/s)      [14] F normal force (N)
     [15:18] u tool modes: spindle on, gripper close, vacuum on   (> 0 means on / close)
