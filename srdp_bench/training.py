@@ -17,7 +17,8 @@ when :mod:`srdp_bench.baselines` is imported), parses that trainer's config clas
 * ``--resume`` continues from ``<out>/last.pt`` and reproduces the uninterrupted run exactly (same
   config required; the data order is a function of seed and epoch, the noise generator is restored).
 * periodic evaluation (``--eval-every-epochs N``): the EMA policy through the evaluation harness
-  (``srdp_bench.evaluation``, imported only then) on ``eval_episodes`` seeds from ``eval_seed``.
+  (``srdp_bench.evaluation``, imported only then) on ``eval_episodes`` seeds from ``eval_seed``; the
+  harness's rows go to ``<out>/eval/step-<N>.jsonl``.
 
 A method implements :meth:`MethodTrainer.build_model` and :meth:`MethodTrainer.loss` (and, if it
 is not plain DP, its policy class and extra checkpoint fields); the loop is shared.
@@ -41,7 +42,7 @@ from torch import nn
 
 from srdp_bench.dataset import DemoDataset
 from srdp_bench.diffusion.codec import ActionCodec
-from srdp_bench.atomic_io import atomic_write_bytes, check_writable_folder
+from srdp_bench.atomic_io import atomic_write_bytes, atomic_write_text, check_writable_folder
 from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
 from srdp_bench.diffusion.ema import EMA
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
@@ -529,6 +530,9 @@ class Run:
                                policy_name=self.cfg.policy)
         scalars = eval_scalars(rows)
         scalars["wall_s"] = round(time.perf_counter() - t0, 2)
+        # the harness's rows (stages, failure flags, process signals) stay with the run, for the failure types
+        atomic_write_text(self.cfg.out_dir / "eval" / f"step-{self.step:07d}.jsonl",
+                          "".join(json.dumps(_jsonable(r)) + "\n" for r in rows))
         self.eval_history.append(dict(step=self.step, epoch=self.epoch + 1, seeds=seeds, scalars=scalars))
         return scalars
 

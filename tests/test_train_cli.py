@@ -126,6 +126,8 @@ def test_periodic_evaluation_goes_through_the_harness(demos, tmp_path, monkeypat
     evals = json.loads((out / "summary.json").read_text())["evals"]
     assert [e["step"] for e in evals] == [5, 10]
     assert evals[0]["scalars"]["success/a"] == 1.0 and evals[0]["scalars"]["workflow_success"] == 0.5
+    kept = [json.loads(line) for line in (out / "eval" / "step-0000005.jsonl").read_text().splitlines()]
+    assert [r["seed"] for r in kept] == [9001, 9002] and kept[1]["success"] == {"a": True, "b": False}
 
 
 def test_learning_curves_read_a_runs_evaluations_and_name_a_folder_that_is_not_one(tmp_path, capsys):
