@@ -251,13 +251,15 @@ class DemoDataset:
 
 def write_synthetic_demos(path: Path | str, lengths: Sequence[int] = (5, 7), obs_dim: int = 4, action_dim: int = 3,
                           num_stages: int = 2, env_id: str | None = "srdp_bench.tasks:CoatingPolishing-v1",
-                          task_version: str = "synthetic-0", seed: int = 0, pattern: str = "index") -> Path:
+                          task_version: str = "synthetic-0", seed: int = 0, pattern: str = "index",
+                          process_signals: Sequence[str] = ("a", "b", "c")) -> Path:
     """Write ``path`` (.h5) + its .json in the demos CLI's format, with values one can predict
     (``env_id=None``: a file that names no env).
 
     ``pattern="index"``: obs[t] = 1000 j + t in every column (+ 0.1 * column), actions[t] = 1000 j + t + 0.5
-    (+ 0.1 * column), stage = t * num_stages // (T+1), process = [t, -t, ...]; ``"smooth"``: a noisy
-    learnable map (actions a smooth function of the observation) for loss-falls tests.
+    (+ 0.1 * column), stage = t * num_stages // (T+1), process = [t, -t, j] repeated over the
+    ``process_signals`` columns; ``"smooth"``: a noisy learnable map (actions a smooth function of the
+    observation) for loss-falls tests.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -287,11 +289,12 @@ def write_synthetic_demos(path: Path | str, lengths: Sequence[int] = (5, 7), obs
             stage = (np.arange(T + 1) * num_stages) // (T + 1)
             g.create_dataset("stage", data=stage.astype(np.int64))
             g.create_dataset("activity", data=np.eye(num_stages, dtype=bool)[stage])
-            proc = np.stack([np.arange(T + 1), -np.arange(T + 1), np.full(T + 1, j)], 1).astype(np.float32)
+            cols = (np.arange(T + 1), -np.arange(T + 1), np.full(T + 1, j))
+            proc = np.stack([cols[c % 3] for c in range(len(process_signals))], 1).astype(np.float32)
             g.create_dataset("process", data=proc)
             episodes.append(dict(episode_id=j, episode_seed=seed + j, elapsed_steps=T))
     meta = dict(env_info=dict(env_id=env_id, env_kwargs={}), episodes=episodes, task_version=task_version,
                 stage_names=[f"stage_{i}" for i in range(num_stages)], labels_aligned_with="obs",
-                process_signals={"a": "1", "b": "1", "c": "1"})
+                process_signals={name: "1" for name in process_signals})
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
     return path

@@ -150,26 +150,28 @@ def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | Non
                              demos: Path | None = None, steps: int = 30, warmup: int = 5, threads: int = 2,
                              batch_size: int | None = None) -> dict[str, Any]:
     from srdp_bench.dataset import write_synthetic_demos
+    from srdp_bench.demos import PROCESS_SIGNALS
     from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
     from srdp_bench.tasks import TASK_ENV_IDS
-    from srdp_bench.training import Run, get_trainer
+    from srdp_bench.training import Run, get_trainer, task_state_layout
+    from srdp_bench.tasks.process_controller import ACTION_DIM
 
     if steps < 1 or warmup < 0:
         raise ValueError("need steps >= 1 and warmup >= 0")
     trainer = get_trainer(policy_name)
     ck = checkpoint if checkpoint is not None else default_checkpoint_path(policy_name, task)
     stored: dict = {}
-    obs_dim, act_dim = 66, 18
     if Path(ck).is_file():
-        payload = load_checkpoint(ck, policy=policy_name)
-        stored = payload["meta"].get("train_config", {})
-        obs_dim, act_dim = int(payload["obs_shape"][0]), int(payload["action_dim"])
+        stored = load_checkpoint(ck, policy=policy_name)["meta"].get("train_config", {})
     demo_path = Path(demos) if demos else Path("demos") / task / f"{task}_expert.h5"
     tmp = None
     if not demo_path.is_file():
         tmp = tempfile.TemporaryDirectory(prefix="srdp-bench-")
+        # the task's own sizes and signal names, so every method (ACP needs the force) trains on them
+        obs_dim = max(stop for _, stop in task_state_layout(task).values())
         demo_path = write_synthetic_demos(Path(tmp.name) / "synthetic.h5", lengths=(300,) * 4, obs_dim=obs_dim,
-                                          action_dim=act_dim, env_id=TASK_ENV_IDS[task], pattern="smooth")
+                                          action_dim=ACTION_DIM, env_id=TASK_ENV_IDS[task], pattern="smooth",
+                                          process_signals=PROCESS_SIGNALS)
     old_threads = torch.get_num_threads()
     try:
         over = dict(policy=policy_name, task=task, demos=(demo_path,), num_threads=threads, progress=False, out=None,

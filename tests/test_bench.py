@@ -4,7 +4,7 @@ import pytest
 
 from _tiny_training import env_sized_checkpoint
 from srdp_bench.bench import BenchConfig, latency_ratios, latency_stage
-from srdp_bench.policy_bench import measure_chunk_latency
+from srdp_bench.policy_bench import measure_chunk_latency, measure_train_throughput
 
 
 @pytest.fixture(scope="module")
@@ -49,3 +49,10 @@ def test_several_policies_are_timed_interleaved_in_their_own_envs(monkeypatch, c
     out = pb.measure_chunk_latencies(["dp", "acp"], "coating", checkpoints, chunks=2, warmup=1)
     assert order == ["dp", "acp"] * 3
     assert {k: v["n"] for k, v in out.items()} == {"dp": 2, "acp": 2}
+
+
+def test_training_throughput_runs_for_acp_on_synthetic_demos_of_the_tasks_sizes(tmp_path):
+    """ACP relabels the demos' 18-d actions with the measured force: the synthetic stand-in must have both."""
+    out = measure_train_throughput("acp", "coating", tmp_path / "no-checkpoint.pt", demos=tmp_path / "none.h5",
+                                      steps=1, warmup=0, threads=1, batch_size=4)
+    assert out["data"] == "synthetic" and out["samples_per_s"] > 0 and out["config_from"] == "defaults"
