@@ -5,15 +5,18 @@
     python -m srdp_bench.eval --compare dp,hil,acp,srdp --task coating --out runs/compare
     python -m srdp_bench.eval --ablation --task all --out runs/ablation
     python -m srdp_bench.eval merge --out runs/dp          # after --shard i/n runs
+    python -m srdp_bench.eval --policy expert --task coating --quick --video 1 --out runs/v
 
 Outputs per run directory (one task x one policy; ``DIR`` for one task, ``DIR/<task>`` for
 ``--task all``, ``DIR/<policy>[/<task>]`` under ``--compare``/``--ablation``): ``episodes.jsonl``,
 ``run.json``, ``summary.json``, ``tables.md`` and PNG figures; comparisons add ``DIR/tables.md``,
-``DIR/compare.json`` and comparison PNGs. Exit status 2, with one line naming the flag or file and
+``DIR/compare.json`` and comparison PNGs; ``--video N`` adds ``<run dir>/videos/*.mp4``
+(:mod:`srdp_bench.evaluation.video`). Exit status 2, with one line naming the flag or file and
 the cause, for an unknown policy, task or protocol, bad flags (empty ``--seeds`` included), a
 missing, corrupt or directory checkpoint, an unusable ``--out`` (a file, under a file, not
 writable, or holding an earlier run without ``--resume``/``--overwrite``), a corrupt results file,
-or a resume that does not match (the message lists what differs). Ctrl-C stops the run with the
+a resume that does not match (the message lists what differs), or ``--video`` without a render
+device. Ctrl-C stops the run with the
 rows written so far kept (exit status 130).
 Everything else lives in :mod:`srdp_bench.evaluation`; the user guide is ``docs/evaluation.md``.
 """
@@ -74,6 +77,8 @@ class EvalConfig:
     """write PNG figures"""
     plugin: tuple[str, ...] = ()
     """modules to import first (each may register policies)"""
+    video: int = 0
+    """record the first N planned episodes of each policy and task as MP4 in <run dir>/videos/ (needs a Vulkan device)"""
 
 
 @dataclass
@@ -123,6 +128,8 @@ def _child_args(cfg: EvalConfig, policy: str, out: Path, protocol: str, retry: i
         args.append("--no-prompting")
     if cfg.plugin:
         args += ["--plugin", *cfg.plugin]
+    if cfg.video:
+        args += ["--video", str(cfg.video)]
     return args
 
 
@@ -144,6 +151,31 @@ def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadErro
         raise
     except BaseException as exc:  # noqa: BLE001 - e.g. no expert for this task, a checkpoint given to it, sys.exit
         raise UsageError(f"cannot build policy {name!r} for task {sp.task!r}: {type(exc).__name__}: {exc}") from None
+
+
+def _to_record(sp, missing, n: int) -> list:
+    from srdp_bench.evaluation.video import episodes_to_record
+
+    return episodes_to_record(sp.episodes, missing, n)
+
+
+def _run_recorded(sp, policy, env, missing, target, record, *, progress: bool, retry: int) -> None:
+    """``run_spec`` through an :class:`~srdp_bench.evaluation.video.EpisodeRecorder` around ``env``
+    that records the episodes ``record`` into ``<run dir>/videos/`` (an unfinished one is dropped)."""
+    from srdp_bench.evaluation import session as S
+    from srdp_bench.evaluation.video import VIDEO_DIR, EpisodeRecorder
+
+    rec = EpisodeRecorder(env, sp.run_dir / VIDEO_DIR, record)
+    try:
+        S.run_spec(sp, policy, rec, missing, target, progress=progress, retry_errors=retry)
+        rec.finish()
+    except BaseException:
+        rec.discard()
+        raise
+    finally:
+        if rec.saved:
+            shown = ", ".join(str(v) for v in rec.saved)
+            _say(f"wrote {len(rec.saved)} video(s): {shown}")
 
 
 def run_main(cfg: EvalConfig) -> int:
@@ -179,6 +211,14 @@ def run_main(cfg: EvalConfig) -> int:
         raise UsageError("--overwrite and --resume exclude each other (move the earlier run aside, or continue it)")
     if cfg.overwrite and shard:
         raise UsageError("--overwrite moves a whole run aside: use it without --shard (e.g. with --workers)")
+    if cfg.video < 0:
+        raise UsageError(f"--video must be >= 0 (episodes to record per policy and task), got {cfg.video}")
+    if cfg.video:
+        from srdp_bench.evaluation.video import render_device_message
+
+        why = render_device_message()
+        if why:
+            raise UsageError(why)
 
     from srdp_bench.evaluation.runner import make_task_env, task_env_ids
 
@@ -268,6 +308,9 @@ def run_main(cfg: EvalConfig) -> int:
                 raise UsageError(f"a worker failed (logs in {base_of(p) / '.logs'}); rerun with --resume")
             for sp in specs[p]:
                 R.merge_dir(sp.run_dir)
+                vids = sorted((sp.run_dir / "videos").glob("*.mp4")) if cfg.video else []
+                if vids:
+                    _say(f"{len(vids)} video(s) in {sp.run_dir / 'videos'}")
             continue
         built = []      # every env and policy first, so that a bad checkpoint fails before any episode runs
         try:
@@ -277,13 +320,22 @@ def run_main(cfg: EvalConfig) -> int:
                     if resume and not shard:
                         S.prepare(sp, resume=True)
                     continue
-                env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
+                if cfg.video and _to_record(sp, missing, cfg.video):
+                    from srdp_bench.evaluation.video import make_recording_env
+
+                    env = make_recording_env(sp.task, max_episode_steps=sp.max_episode_steps)
+                else:
+                    env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
                 built.append((sp, env, None))
                 built[-1] = (sp, env, _build_policy(p, env, sp, make_policy, UnknownPolicyError, PolicyLoadError))
             for sp, env, policy in built:
                 target = S.prepare(sp, resume=resume, shard=shard, overwrite=cfg.overwrite)
                 missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
-                S.run_spec(sp, policy, env, missing, target, progress=cfg.progress, retry_errors=retry)
+                record = _to_record(sp, missing, cfg.video) if cfg.video else []
+                if not record:
+                    S.run_spec(sp, policy, env, missing, target, progress=cfg.progress, retry_errors=retry)
+                    continue
+                _run_recorded(sp, policy, env, missing, target, record, progress=cfg.progress, retry=retry)
         finally:
             for _, env, _ in built:
                 env.close()
