@@ -139,3 +139,21 @@ def test_overlay_shows_stage_force_feed_and_support_force():
     assert lines == {"t": "1.50 s", "stage": "2/3 b", "force": "12.3 N", "feed": "12.3 mm/s",
                      "spindle": "3000 rpm", "support force": "4.6 N"}
     assert V.overlay_lines({"stage": torch.tensor([3])}, ("a", "b", "c"))["stage"] == "workflow done"
+
+
+def test_media_gif_loops_and_fits_its_size_limit():
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    from srdp_bench.media import fit_gif, pick
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for _ in range(40)]
+    assert pick(frames, 5)[0] is frames[0] and pick(frames, 5)[-1] is frames[-1] and len(pick(frames, 50)) == 40
+    big, n_big, _ = fit_gif(frames, n=40, width=64, frame_ms=50, max_bytes=10**7)
+    small, n, width = fit_gif(frames, n=40, width=64, frame_ms=50, max_bytes=len(big) // 2)
+    assert len(small) <= len(big) // 2 and n < n_big == 40 and width == 64
+    im = Image.open(io.BytesIO(small))
+    assert im.n_frames == n and im.info["loop"] == 0 and im.size == (64, 64)

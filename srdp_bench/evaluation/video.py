@@ -175,7 +175,7 @@ class EpisodeRecorder(RecordEpisode):
     def step(self, action):
         if self._writer is None:
             return super().step(action)      # not recording: RecordEpisode passes the step through
-        # RecordEpisode.step's video part, with the overlay built here: under numpy >= 2.3 its own
+        # RecordEpisode.step's video part, with the overlay built here: under numpy 2.4 its own
         # (``float()`` of the (1,) reward, ``extract_scalars_from_info``) fails or drops every value
         capture = self._k % self.frame_every == 0
         if capture and self._video_steps == 0:
