@@ -315,12 +315,12 @@ def train(cfg: TrainConfig, log=print) -> dict:
     summary = {"trajectories": {"train": len(train_t), "val": len(val_t)}, "pairs": len(x),
                "train_loss": final_train, "val_loss": final_val, "load_s": round(load_s, 2),
                "train_s": round(train_s, 2), "wall_s": round(time.perf_counter() - t0, 2)}
-    meta = {"data": [{"path": provenance.display_path(f), "sha256": provenance.sha256_file(f)} for f in files],
+    meta = {"data": [{"path": provenance.shareable_path(f), "sha256": provenance.sha256_file(f)} for f in files],
             "train_config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
             "summary": summary, "versions": provenance.versions(), "git": provenance.git_state(),
             "command": provenance.command(module="srdp_bench.baselines.bc_mlp")}
-    meta["train_config"]["demos"] = [str(p) for p in cfg.demos]
-    meta["train_config"]["out"] = str(out)
+    meta["train_config"]["demos"] = [provenance.shareable_path(p) for p in cfg.demos]
+    meta["train_config"]["out"] = provenance.shareable_path(out)
     ck = {"format": FORMAT, "format_version": FORMAT_VERSION, "policy": NAME, "task": cfg.task,
           "env_id": _env_id(cfg.task, files), "obs_dim": int(D), "action_dim": int(A), "obs_horizon": cfg.obs_horizon,
           "hidden": list(cfg.hidden),

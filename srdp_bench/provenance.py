@@ -137,6 +137,15 @@ def display_path(p: Path | str) -> str:
         return str(p)
 
 
+def shareable_path(p: Path | str | None) -> str | None:
+    """``p`` as a shared file (a checkpoint) may record it: relative when given so, relative to the
+    repository when inside it, else the file name only (an absolute path names someone's machine)."""
+    if p is None or not Path(p).is_absolute():
+        return None if p is None else str(p)
+    shown = display_path(p)
+    return shown if not Path(shown).is_absolute() else Path(p).name
+
+
 def collect(argv: list[str] | None = None, *, module: str | None = "srdp_bench.eval",
             checkpoint: Path | str | None = None) -> dict:
     """Everything above in one dict (the ``provenance`` a run's ``run.json`` should carry)."""

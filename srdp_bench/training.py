@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from srdp_bench.dataset import DemoDataset
+from srdp_bench.provenance import shareable_path
 from srdp_bench.diffusion.codec import ActionCodec
 from srdp_bench.atomic_io import atomic_write_bytes, atomic_write_text, check_writable_folder
 from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
@@ -411,10 +412,15 @@ class Run:
     # -------------------------------------------------------------- checkpoints
     def _meta(self) -> dict[str, Any]:
         m = self.ds.meta
+        config = self.cfg.to_dict()  # a checkpoint is shared: no path of this machine goes into it
+        config.update(out=shareable_path(config["out"]), export=shareable_path(config["export"]),
+                      demos=[shareable_path(p) for p in config["demos"]])
+        data = self.ds.data_record()
+        data["files"] = [{**f, "path": shareable_path(f["path"])} for f in data["files"]]
         return dict(env_id=m["env_id"] or self.cfg.env_id, task=self.cfg.task,
                     task_version=m["task_version"] or current_task_version(self.cfg.task),
                     protocol_version=protocol_version(), stage_names=m["stage_names"],
-                    data=self.ds.data_record(), train_config=self.cfg.to_dict(), step=self.step,
+                    data=data, train_config=config, step=self.step,
                     epoch=self.step / self.steps_per_epoch, steps_per_epoch=self.steps_per_epoch,
                     train_s=round(self.train_s, 3), wall_s=round(self.wall_s, 3),
                     samples_per_s=self.samples_per_s, loss_ema=self.loss_avg,

@@ -44,6 +44,9 @@ def test_cli_runs_end_to_end(demos, tmp_path):
     meta = ship["meta"]
     assert meta["env_id"] == "srdp_bench.tasks:CoatingPolishing-v1" and meta["task_version"] == "synthetic-0"
     assert meta["data"]["files"][0]["sha256"] == sha256_file(demos)
+    # a shipped checkpoint names no folder of the machine it was trained on (tmp_path is outside the repo)
+    assert str(tmp_path) not in json.dumps(meta, default=str)
+    assert meta["data"]["files"][0]["path"] == demos.name and meta["train_config"]["out"] == "run"
     assert meta["train_config"]["steps"] == 6 and meta["train_config"]["model"]["down_dims"] == [16, 32]
     assert "protocol_version" in meta
     assert ship["action_codec"]["rotvec_starts"] == [6, 9] and set(ship["action_codec"]["binary"]) == {"15", "16", "17"}
