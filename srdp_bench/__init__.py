@@ -11,4 +11,8 @@ try:
 except PackageNotFoundError:  # running from a source tree that was not pip-installed
     __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "MissingExtraError"]
+
+
+class MissingExtraError(RuntimeError):
+    """An optional dependency a command needs is not installed; the message names the extra (exit 1)."""

@@ -48,6 +48,7 @@ from typing import Optional
 import numpy as np
 import tyro
 
+from srdp_bench import MissingExtraError
 from srdp_bench.atomic_io import FolderError, atomic_write_bytes, atomic_write_text, check_writable_folder
 
 CODEBASE_VERSION = "v3.0"
@@ -61,10 +62,6 @@ REQUIRED = ("obs", "actions", "stage", "activity", "process")
 
 class ExportError(ValueError):
     """Bad input for an export; the message names the flag or file and the cause (exit status 2)."""
-
-
-class MissingDependency(RuntimeError):
-    """pyarrow is not installed (exit status 1)."""
 
 
 @dataclass
@@ -223,7 +220,7 @@ def _pyarrow():
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
-        raise MissingDependency("srdp-export needs pyarrow: pip install 'srdp-bench[export]'") from None
+        raise MissingExtraError("srdp-export needs pyarrow: pip install 'srdp-bench[export]'") from None
     return pa, pq
 
 
@@ -446,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     except ExportError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except MissingDependency as exc:
+    except MissingExtraError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:

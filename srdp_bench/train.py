@@ -24,7 +24,8 @@ import tyro  # noqa: E402
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from srdp_bench.training import MissingExtraError, available_trainers, get_trainer, train
+    from srdp_bench import MissingExtraError
+    from srdp_bench.training import available_trainers, get_trainer, train
 
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)

@@ -40,6 +40,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from srdp_bench import MissingExtraError
 from srdp_bench.dataset import DemoDataset
 from srdp_bench.provenance import shareable_path
 from srdp_bench.diffusion.codec import ActionCodec
@@ -59,10 +60,6 @@ POSITION_TARGETS = ("tcp", "world")
 TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
 TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
 NORMALIZER_FIT_WINDOWS = 20000   # windows the action normaliser is fitted on (evenly spaced)
-
-
-class MissingExtraError(RuntimeError):
-    """An optional dependency the command needs is not installed (the message says which extra)."""
 
 
 def task_env_ids() -> dict[str, str]:
