@@ -62,8 +62,8 @@ from srdp_bench.diffusion.queue import ObsHistory
 from srdp_bench.policies import PolicyLoadError, register_policy
 from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, ConstraintConfig, GuidancePlan,
                                          ProjectionPlan, ProjectionResult, guidance_step, project_actions)
-from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, transition_loss,
-                                         transition_matrix)
+from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, ordered_transition,
+                                         transition_loss, transition_matrix)
 from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
 
 NAME = "srdp"
@@ -134,6 +134,9 @@ class SRDPTrainConfig(TrainConfig):
     """weight of the transition-consistency loss L_trans"""
     transition_smoothing: float = 1.0
     """Laplace smoothing (pseudo-count per transition) of T estimated from the demo labels"""
+    ordered_stages: bool = True
+    """the workflow's stages run in order: T (training and the deployed filter) has no backward
+    transition, and the deployed filter is monotone (a stage it was sure of rules out earlier ones)"""
     teacher_forcing: float = 0.0
     """probability of conditioning the denoiser on the one-hot label instead of the soft posterior"""
     stage_dropout: float = 0.1
@@ -162,7 +165,7 @@ class SRDPTrainConfig(TrainConfig):
 
 
 METHOD_FIELDS = ("stage_history", "stage_hidden", "stage_embed_dim", "lambda_s", "lambda_t", "transition_smoothing",
-                 "teacher_forcing", "stage_dropout", "detach_stage_for_diffusion")
+                 "ordered_stages", "teacher_forcing", "stage_dropout", "detach_stage_for_diffusion")
 
 
 def stage_sequences(ds: DemoDataset) -> list[torch.Tensor]:
@@ -200,7 +203,11 @@ class SRDPPolicy(DiffusionPolicy):
         self.layout = ActionLayout(force=c.encoded_index(ENV_LAYOUT.force), feed=c.encoded_index(ENV_LAYOUT.feed),
                                    omega=c.encoded_index(ENV_LAYOUT.omega))
         self.stage_obs = ObsHistory(model.stage_history)
-        self.filter = StageFilter(model.transition.to(self.device))
+        T = model.transition.to(self.device)
+        ordered = bool(((kw.get("payload") or {}).get("method_config") or {}).get("ordered_stages", True))
+        if ordered:
+            T = ordered_transition(T)    # checkpoints from before the option: their smoothed T, ordered
+        self.filter = StageFilter(T, monotone=ordered)
         self.last_executed: torch.Tensor | None = None   # (B, 2) last executed (F, v)
         self._last_projection_record = None   # of the last chunk's executed (k = 0) projection
         self.last_stage: torch.Tensor | None = None
@@ -352,7 +359,8 @@ class SRDPTrainer(MethodTrainer):
     def build_model(self, cfg: SRDPTrainConfig, obs_shape, action_dim: int) -> SRDPModel:
         S = self.num_stages(cfg)
         ds = getattr(self, "_ds", None)
-        T = transition_matrix(stage_sequences(ds), S, cfg.transition_smoothing) if ds is not None else None
+        T = (transition_matrix(stage_sequences(ds), S, cfg.transition_smoothing, ordered=cfg.ordered_stages)
+             if ds is not None else None)
         self._cfg = cfg
         return SRDPModel(cfg.model, tuple(obs_shape), action_dim, S, cfg.stage_history, cfg.stage_hidden,
                          cfg.stage_embed_dim, T)

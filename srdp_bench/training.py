@@ -43,7 +43,7 @@ from torch import nn
 from srdp_bench import MissingExtraError
 from srdp_bench.dataset import DemoDataset
 from srdp_bench.provenance import shareable_path
-from srdp_bench.diffusion.codec import ActionCodec
+from srdp_bench.diffusion.codec import ActionCodec, PlanarFrame
 from srdp_bench.atomic_io import atomic_write_bytes, atomic_write_text, check_writable_folder
 from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
 from srdp_bench.diffusion.ema import EMA
@@ -55,7 +55,7 @@ from srdp_bench.diffusion.policy import DiffusionPolicy, bare_env_id
 RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every", "progress",
                       "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos")
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
-POSITION_TARGETS = ("tcp", "world")
+POSITION_TARGETS = ("tcp", "workpiece", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
 TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
 TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
@@ -100,7 +100,9 @@ class TrainConfig:
     """two-valued env-action dims; decoded samples snap to the demonstrated values (default: the tool
     modes 15, 16, 17 that take two values in the demos; the inner task's vacuum is constant)"""
     position_targets: str = "tcp"
-    """tcp: position targets relative to the arm's current TCP (from the observation); world: absolute"""
+    """tcp: position targets relative to the arm's current TCP (from the observation); workpiece: in
+    the horizontal frame of the workpiece pose the task publishes, rotations and the observation's
+    TCP and object positions too; world: absolute"""
     norm_quantile: float = 0.005
     """normaliser bounds at this quantile and 1 - it (outliers excluded); 0: min and max"""
     obs_clamp: float = 1.5
@@ -224,27 +226,32 @@ class MethodTrainer:
         return {0: "left", 3: "right"}
 
     def codec(self, cfg: TrainConfig, ds: DemoDataset) -> ActionCodec:
-        relative = {}
-        if cfg.position_targets == "tcp":
-            layout = task_state_layout(cfg.task)
+        relative, frame, framed = {}, None, ()
+        if cfg.position_targets in ("tcp", "workpiece"):
+            layout, workpiece = task_state_facts(cfg.task)
             state_dim = max(stop for _, stop in layout.values())
             if ds.obs_dim != state_dim:
                 raise ValueError(f"the demos' observations have {ds.obs_dim} values, the {cfg.task} task's state "
                                  f"{state_dim}: regenerate the demos")
-            relative = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
+            if cfg.position_targets == "tcp":
+                relative = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
+            else:
+                frame = workpiece_frame(layout, workpiece)
+                framed = tuple(self.relative_targets(cfg))
         binary = cfg.binary_dims
         if binary is None:
             binary = tuple(i for i in TOOL_MODE_DIMS if torch.unique(ds.actions[:, i]).numel() >= 2)
-        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative)
+        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative, frame, framed)
 
     def fit_normalizers(self, cfg: TrainConfig, ds: DemoDataset, codec: ActionCodec) -> dict[str, MinMaxNormalizer]:
         """Observation and (encoded) action bounds at ``norm_quantile``; binary commands keep their two
-        values. Relative actions are fitted on evenly spaced windows (each needs its reference obs)."""
+        values. Relative actions are fitted on evenly spaced windows (each needs its reference obs). With
+        a workpiece frame the observation normaliser localises the positions in it."""
         idx = torch.linspace(0, len(ds) - 1, min(len(ds), NORMALIZER_FIT_WINDOWS)).long()
         batch = ds.get_batch(idx)
         enc = codec.encode(batch["action"], batch["obs"][:, -1])
         exact = tuple(codec.encoded_index(i) for i in codec.binary)
-        return {"obs": MinMaxNormalizer.fit(ds.obs, quantile=cfg.norm_quantile, clamp=cfg.obs_clamp),
+        return {"obs": MinMaxNormalizer.fit(ds.obs, quantile=cfg.norm_quantile, clamp=cfg.obs_clamp, frame=codec.frame),
                 "action": MinMaxNormalizer.fit(enc, quantile=cfg.norm_quantile, clamp=1.0, exact_dims=exact)}
 
     def extra_cond_dim(self, cfg: TrainConfig) -> int:
@@ -313,14 +320,30 @@ def epoch_permutation(n: int, seed: int, epoch: int) -> torch.Tensor:
 
 def task_state_layout(task: str) -> dict[str, tuple[int, int]]:
     """The task's flat state layout (``PolishingTaskEnv.state_layout``), from a freshly reset env."""
+    return task_state_facts(task)[0]
+
+
+def task_state_facts(task: str) -> tuple[dict[str, tuple[int, int]], str]:
+    """The task's flat state layout and the layout key of its workpiece pose (what the task publishes:
+    ``state_layout``, ``workpiece_pose_key``), from a freshly reset env."""
     from srdp_bench.evaluation.runner import make_task_env
 
     env = make_task_env(task)
     try:
         env.reset(seed=0)
-        return env.unwrapped.state_layout()
+        return env.unwrapped.state_layout(), env.unwrapped.workpiece_pose_key()
     finally:
         env.close()
+
+
+def workpiece_frame(layout: dict[str, tuple[int, int]], workpiece: str) -> PlanarFrame:
+    """The frame of the pose at layout key ``workpiece``, localising the position of every other pose
+    in the state (the ``extra/*_pose`` keys: both TCPs and the task's objects)."""
+    if workpiece not in layout:
+        raise ValueError(f"the task publishes workpiece pose {workpiece!r}, not in its state layout")
+    points = [start for key, (start, stop) in layout.items()
+              if key.startswith("extra/") and key.endswith("_pose") and key != workpiece and stop - start == 7]
+    return PlanarFrame(layout[workpiece][0], points)
 
 
 def protocol_version(name: str = "paper") -> str | None:

@@ -78,6 +78,7 @@ class CoatingPolishingEnv(PolishingTaskEnv):
     task_name = TASK_FILE
     TASK_FLAGS = TASK_FLAGS
     TASK_RAW = TASK_RAW
+    WORKPIECE_POSE = "cabin_pose"
     N_ACC = 12
     N_TIMERS = 3
 

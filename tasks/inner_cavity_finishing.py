@@ -74,6 +74,7 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
     task_name = TASK_FILE
     TASK_FLAGS = TASK_FLAGS
     TASK_RAW = TASK_RAW
+    WORKPIECE_POSE = "section_pose"
     N_ACC = N_SHARED_ACC + 1
     N_TIMERS = 3
     TASK_STATE = ("wall_steps", "wall_now")

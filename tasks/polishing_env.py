@@ -105,6 +105,7 @@ class PolishingTaskEnv(BaseEnv):
     N_ACC = N_SHARED_ACC
     N_TIMERS = 2
     TASK_STATE: tuple[str, ...] = ()   # extra tensor attributes saved in the task state
+    WORKPIECE_POSE: str = ""   # key of the worked part's pose in the state observation (see state_layout)
 
     def __init__(self, *args, robot_uids=("srdp_panda_gripper", "srdp_panda_spindle"), task_file: str | None = None,
                  **kwargs):
@@ -757,6 +758,11 @@ class PolishingTaskEnv(BaseEnv):
         if pos != total:
             raise RuntimeError(f"state layout covers {pos} values, the flat state has {total}")
         return layout
+
+    def workpiece_pose_key(self) -> str:
+        """``state_layout`` key of the pose (p, q wxyz) of the part the process stages work on, published
+        so that a policy can express targets and observations in the workpiece's frame."""
+        return f"extra/{self.WORKPIECE_POSE}"
 
     def _object_poses(self) -> dict[str, torch.Tensor]:
         """Hook: task object poses (N, 7) for state observation modes."""

@@ -136,3 +136,103 @@ def test_by_default_a_tool_mode_the_demos_hold_constant_is_not_a_binary_dimensio
     assert codec.binary == {15: (0.0, 1.0), 16: (-1.0, 1.0)}
     with pytest.raises(ValueError, match="dimension 17 is constant"):
         trainer.codec(TrainConfig(task="inner", position_targets="world", binary_dims=(15, 16, 17)), demos)
+
+
+# ---------------------------------------------------------------------- workpiece frame
+POSE, VAC = 50, 20                     # where the workpiece pose and another object's position sit
+
+
+def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
+    return torch.stack([torch.cos(yaw / 2), torch.zeros_like(yaw), torch.zeros_like(yaw), torch.sin(yaw / 2)], -1)
+
+
+def _framed_codec():
+    from srdp_bench.diffusion.codec import PlanarFrame
+
+    frame = PlanarFrame(POSE, (LEFT, RIGHT, VAC))
+    return ActionCodec(18, (6, 9), {15: (0.0, 1.0)}, frame=frame, framed=(0, 3)), frame
+
+
+def _framed_chunk(g, yaw, shift):
+    a, obs = _chunk(g)
+    obs[:, POSE:POSE + 3] = torch.tensor(shift)
+    obs[:, POSE + 3:POSE + 7] = _yaw_quat(torch.full((obs.shape[0],), yaw))
+    return a, obs
+
+
+def test_workpiece_frame_round_trips_positions_and_rotations():
+    g = torch.Generator().manual_seed(3)
+    codec, _ = _framed_codec()
+    a, obs = _framed_chunk(g, 0.06, [0.01, -0.015, 0.2])
+    back = codec.decode(codec.encode(a, obs), obs)
+    assert torch.allclose(back[..., :6], a[..., :6], atol=1e-6)
+    assert torch.equal(back[..., 12:], a[..., 12:])
+    R, R_back = axis_angle_to_matrix(a[..., 6:12].reshape(-1, 3)), axis_angle_to_matrix(back[..., 6:12].reshape(-1, 3))
+    assert torch.allclose(R, R_back, atol=1e-5)
+    again = ActionCodec.from_state_dict(codec.state_dict())
+    assert torch.allclose(again.decode(codec.encode(a, obs), obs), back)
+
+
+def test_a_path_on_a_moved_workpiece_encodes_to_the_same_numbers():
+    """The same target path on the workpiece, placed elsewhere and turned, is one encoded chunk, and the
+    localised observation of the TCPs and objects is the same too: what the policy learns carries over
+    from one randomised placement to the next."""
+    from srdp_bench.diffusion.codec import _rot_z
+
+    g = torch.Generator().manual_seed(4)
+    codec, frame = _framed_codec()
+    a, obs = _framed_chunk(g, 0.0, [0.0, 0.0, 0.2])
+    yaw, shift = 0.05, torch.tensor([0.012, -0.009, 0.0])
+    Rz = _rot_z(torch.tensor(yaw))
+    moved_a, moved_obs = a.clone(), obs.clone()
+    for s in (0, 3):
+        moved_a[..., s:s + 3] = a[..., s:s + 3] @ Rz.T + shift
+    for s in (LEFT, RIGHT, VAC):
+        moved_obs[:, s:s + 3] = obs[:, s:s + 3] @ Rz.T + shift
+    moved_obs[:, POSE:POSE + 3] += shift
+    moved_obs[:, POSE + 3:POSE + 7] = _yaw_quat(torch.full((obs.shape[0],), yaw))
+    for s in (6, 9):
+        R = axis_angle_to_matrix(a[..., s:s + 3])
+        from srdp_bench.diffusion.codec import matrix_to_axis_angle
+        moved_a[..., s:s + 3] = matrix_to_axis_angle(Rz @ R)
+    assert torch.allclose(codec.encode(moved_a, moved_obs), codec.encode(a, obs), atol=1e-5)
+    local, moved_local = frame.localize_obs(obs), frame.localize_obs(moved_obs)
+    for s in (LEFT, RIGHT, VAC):
+        assert torch.allclose(moved_local[:, s:s + 3], local[:, s:s + 3], atol=1e-6)
+    assert not torch.allclose(moved_obs[:, LEFT:LEFT + 3], obs[:, LEFT:LEFT + 3])
+
+
+def test_the_frame_ignores_the_workpiece_height_so_a_pressed_mount_does_not_move_the_targets():
+    g = torch.Generator().manual_seed(5)
+    codec, _ = _framed_codec()
+    a, obs = _framed_chunk(g, 0.03, [0.0, 0.01, 0.2])
+    sunk = obs.clone()
+    sunk[:, POSE + 2] -= 0.004                       # the cabin 4 mm down on its compliant mount
+    assert torch.equal(codec.encode(a, sunk), codec.encode(a, obs))
+
+
+def test_an_observation_normaliser_with_a_frame_localises_before_scaling_and_saves_it():
+    g = torch.Generator().manual_seed(6)
+    _, frame = _framed_codec()
+    _, obs = _framed_chunk(g, 0.04, [0.02, 0.0, 0.2])
+    n = MinMaxNormalizer.fit(obs, frame=frame, clamp=1.5)
+    plain = MinMaxNormalizer.fit(frame.localize_obs(obs), clamp=1.5)
+    assert torch.equal(n.normalize(obs), plain.normalize(frame.localize_obs(obs)))
+    again = MinMaxNormalizer.from_state_dict(n.state_dict())
+    assert again.frame.state_dict() == frame.state_dict() and torch.equal(again.normalize(obs), n.normalize(obs))
+
+
+def test_the_trainer_builds_the_workpiece_frame_from_what_each_task_publishes():
+    from types import SimpleNamespace
+
+    from srdp_bench.training import TrainConfig, get_trainer, task_state_facts
+
+    for task, key in (("coating", "extra/cabin_pose"), ("inner", "extra/section_pose")):
+        layout, workpiece = task_state_facts(task)
+        assert workpiece == key
+        demos = SimpleNamespace(actions=torch.zeros(4, 18), obs_dim=max(stop for _, stop in layout.values()))
+        demos.actions[:2, 15] = 1.0
+        codec = get_trainer("dp").codec(TrainConfig(task=task, position_targets="workpiece", binary_dims=(15,)), demos)
+        assert codec.frame.pose_index == layout[key][0] and codec.framed == (0, 3) and not codec.relative
+        points = {layout[k][0] for k in ("extra/left_tcp_pose", "extra/right_tcp_pose")}
+        assert points < set(codec.frame.obs_points) and layout[key][0] not in codec.frame.obs_points

@@ -11,7 +11,8 @@ from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import write_synthetic_demos
 from srdp_bench.diffusion.checkpoint import save_checkpoint
 from srdp_bench.policies import available_policies, make_policy
-from srdp_bench.srdp.stage_model import StageFilter, filter_step, transition_loss, transition_matrix
+from srdp_bench.srdp.stage_model import (StageFilter, filter_step, ordered_transition, transition_loss,
+                                         transition_matrix)
 
 from srdp_bench.baselines.srdp import ABLATIONS, SRDPPolicy, SRDPTrainConfig
 
@@ -68,6 +69,28 @@ def test_online_filter_stays_normalised_and_does_not_jump_backwards():
     prev, logits = torch.tensor([[0.2, 0.5, 0.3]]), torch.tensor([[0.3, -1.0, 2.0]])
     want = torch.softmax(logits, -1) * (prev @ T)
     assert torch.allclose(filter_step(logits, prev, T), want / want.sum(), atol=1e-6)
+
+
+def test_an_ordered_prior_never_lets_the_posterior_move_back_to_an_earlier_stage():
+    """The failure measured on the coating task: many confident "still the earlier stage" frames. A
+    smoothed T yields to them and the posterior goes back; the ordered, monotone filter (the workflow's
+    order) holds, and still moves forward on a clear later-stage signal."""
+    labels = [torch.tensor([0] * 40 + [1] * 40 + [2] * 40) for _ in range(5)]
+    smoothed, ordered = transition_matrix(labels, 3, 1.0), transition_matrix(labels, 3, 1.0, ordered=True)
+    assert float(ordered[1, 0]) == 0.0 and float(ordered[2, :2].sum()) == 0.0 and float(ordered[0, 2]) > 0
+    assert torch.allclose(ordered.sum(1), torch.ones(3)) and torch.allclose(ordered_transition(smoothed), ordered)
+    back = torch.tensor([[8.0, 0.0, 0.0]])                 # g_phi sure it is stage 0
+    stages = {}
+    for name, T in (("smoothed", smoothed), ("ordered", ordered)):
+        f = StageFilter(T, monotone=name == "ordered")
+        f.update(torch.tensor([[0.0, 8.0, 0.0]]))
+        for _ in range(10):
+            f.update(back)
+        stages[name] = int(f.stage)
+        for _ in range(4):
+            f.update(torch.tensor([[0.0, 0.0, 8.0]]))
+        assert int(f.stage) == 2
+    assert stages == {"smoothed": 0, "ordered": 1}
 
 
 # ---------------------------------------------------------------------- trainer / policy

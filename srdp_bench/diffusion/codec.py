@@ -29,6 +29,17 @@ The encoded layout replaces each triplet in place by six numbers, so later indic
 triplet before them: :meth:`ActionCodec.encoded_index` maps an env-action index (e.g. the force
 ``F`` at 14) to its index in the encoded action (20 with two triplets at 6 and 9). Hooks that work
 on sampled actions (guidance, projection) use it.
+
+Position targets can instead be encoded in the *workpiece frame* (``frame``, a
+:class:`PlanarFrame`): the horizontal frame of a pose the task publishes in its state (the coating
+cabin, the inner section), origin at its x, y, x axis along its yaw, world z kept. The position
+triplets in ``framed`` and every rotation triplet are expressed in that frame, so a path the expert
+runs on the workpiece is the same numbers in every episode whatever the workpiece's randomised
+placement (coating: +-15 mm, +-0.06 rad), and no error integrates from chunk to chunk as it does
+with TCP-relative targets. The frame's vertical offset is left out on purpose: the coating cabin
+sits on a compliant mount, and a target that followed the mount's deflection would press harder
+the more it pressed. The same frame localises the observation (see
+:class:`~srdp_bench.diffusion.normalizer.MinMaxNormalizer`'s ``frame``).
 """
 
 from __future__ import annotations
@@ -102,13 +113,74 @@ def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
 VERSION = 2   # 1: absolute world-frame position targets (before ``relative``); refused on load
 
 
+def _rot_z(yaw: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations about world z by ``yaw`` (...) rad."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    z, o = torch.zeros_like(yaw), torch.ones_like(yaw)
+    return torch.stack([c, -s, z, s, c, z, z, z, o], dim=-1).reshape(*yaw.shape, 3, 3)
+
+
+class PlanarFrame:
+    """The horizontal frame of the pose at ``pose_index`` of a flat state (p xyz m, q wxyz): origin at
+    its (x, y), x axis along its yaw about world z, z the world's. ``obs_points``: state indices where
+    position triplets start that :meth:`localize_obs` expresses in this frame."""
+
+    def __init__(self, pose_index: int, obs_points: Sequence[int] = ()):
+        self.pose_index = int(pose_index)
+        self.obs_points = tuple(int(i) for i in obs_points)
+        if self.pose_index < 0 or any(i < 0 or self.pose_index - 3 < i < self.pose_index + 7 for i in self.obs_points):
+            raise ValueError(f"frame pose at {self.pose_index} overlaps a localised point in {self.obs_points}")
+
+    def origin_yaw(self, ref_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., 2) origin m and (...) yaw rad of the reference pose in states ``ref_obs`` (..., D)."""
+        i = self.pose_index
+        w, x, y, z = (ref_obs[..., i + 3 + k] for k in range(4))
+        return ref_obs[..., i:i + 2], torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+    def rotation(self, ref_obs: torch.Tensor) -> torch.Tensor:
+        """(..., 3, 3) the frame's rotation in the world."""
+        return _rot_z(self.origin_yaw(ref_obs)[1])
+
+    def to_local(self, p: torch.Tensor, ref_obs: torch.Tensor) -> torch.Tensor:
+        """World points ``p`` (..., 3) -> frame coordinates; ``ref_obs`` broadcasts against ``p[..., 0]``."""
+        o, yaw = self.origin_yaw(ref_obs)
+        dx, dy = p[..., 0] - o[..., 0], p[..., 1] - o[..., 1]
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        return torch.stack([c * dx + s * dy, -s * dx + c * dy, p[..., 2]], dim=-1)
+
+    def to_world(self, q: torch.Tensor, ref_obs: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`to_local`."""
+        o, yaw = self.origin_yaw(ref_obs)
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        return torch.stack([o[..., 0] + c * q[..., 0] - s * q[..., 1], o[..., 1] + s * q[..., 0] + c * q[..., 1],
+                            q[..., 2]], dim=-1)
+
+    def localize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """States (..., D) with each ``obs_points`` triplet in this frame (each state its own frame)."""
+        if not self.obs_points:
+            return obs
+        out = obs.clone()
+        for i in self.obs_points:
+            out[..., i:i + 3] = self.to_local(obs[..., i:i + 3], obs)
+        return out
+
+    def state_dict(self) -> dict:
+        return {"pose_index": self.pose_index, "obs_points": list(self.obs_points)}
+
+    @classmethod
+    def from_state_dict(cls, d: dict | None) -> "PlanarFrame | None":
+        return None if d is None else cls(int(d["pose_index"]), d.get("obs_points", ()))
+
+
 class ActionCodec:
     """Encodes the axis-angle triplets starting at ``rotvec_starts`` as 6-D rotations and the position
     triplets in ``relative`` (action start -> observation index of the reference position) relative
-    to the reference observation (see module doc)."""
+    to the reference observation, or the triplets in ``framed`` and every rotation in the workpiece
+    ``frame`` (see module doc)."""
 
     def __init__(self, raw_dim: int, rotvec_starts: Sequence[int] = (),
-                 binary: dict[int, tuple[float, float]] | None = None, relative: dict[int, int] | None = None):
+                 binary: dict[int, tuple[float, float]] | None = None, relative: dict[int, int] | None = None,
+                 frame: PlanarFrame | None = None, framed: Sequence[int] = ()):
         starts = sorted(int(s) for s in rotvec_starts)
         if any(s < 0 or s + 3 > raw_dim for s in starts) or any(b - a < 3 for a, b in zip(starts, starts[1:])):
             raise ValueError(f"rotvec triplets at {starts} do not fit a {raw_dim}-d action without overlap")
@@ -117,6 +189,13 @@ class ActionCodec:
             if a < 0 or a + 3 > raw_dim or o < 0 or any(s < a + 3 and a < s + 3 for s in starts):
                 raise ValueError(f"relative position triplet at {a} (observation index {o}) is outside the "
                                  f"action or overlaps a rotation triplet")
+        self.frame, self.framed = frame, tuple(sorted(int(a) for a in framed))
+        if self.framed and frame is None:
+            raise ValueError("framed position triplets need a frame")
+        for a in self.framed:
+            if a < 0 or a + 3 > raw_dim or a in self.relative or any(s < a + 3 and a < s + 3 for s in starts):
+                raise ValueError(f"framed position triplet at {a} is outside the action, relative, or overlaps "
+                                 f"a rotation triplet")
         self.raw_dim, self.rotvec_starts = int(raw_dim), tuple(starts)
         self.encoded_dim = self.raw_dim + 3 * len(starts)
         self.binary: dict[int, tuple[float, float]] = {}
@@ -130,7 +209,8 @@ class ActionCodec:
 
     @classmethod
     def fit(cls, actions: torch.Tensor, rotvec_starts: Sequence[int] = (), binary_dims: Sequence[int] = (),
-            relative: dict[int, int] | None = None) -> "ActionCodec":
+            relative: dict[int, int] | None = None, frame: PlanarFrame | None = None,
+            framed: Sequence[int] = ()) -> "ActionCodec":
         """Codec for demo ``actions`` (N, A): each binary dimension's ``(off, on)`` is its (min, max) there.
 
         A binary dimension must take at least two values; values between them (the expert's gripper
@@ -143,7 +223,7 @@ class ActionCodec:
                 raise ValueError(f"action dimension {i} is constant in the demos ({vals.tolist()}); "
                                  f"it cannot be a binary dimension")
             binary[int(i)] = (float(vals[0]), float(vals[-1]))
-        return cls(actions.shape[-1], rotvec_starts, binary, relative)
+        return cls(actions.shape[-1], rotvec_starts, binary, relative, frame, framed)
 
     def encoded_index(self, i: int) -> int:
         """Index in the encoded action of env-action dimension ``i`` (not inside a rotation triplet)."""
@@ -152,9 +232,10 @@ class ActionCodec:
         return i + 3 * sum(1 for s in self.rotvec_starts if s < i)
 
     def _shift(self, a: torch.Tensor, ref_obs: torch.Tensor | None, sign: float) -> torch.Tensor:
-        """``a`` with each relative triplet moved by ``sign`` times its reference position; ``ref_obs``
-        is (..., D) for actions (..., A) or (..., T, A) (one reference for the whole chunk)."""
-        if not self.relative:
+        """``a`` with each relative triplet moved by ``sign`` times its reference position and each
+        framed triplet taken into (sign -1) or out of (+1) the frame; ``ref_obs`` is (..., D) for
+        actions (..., A) or (..., T, A) (one reference for the whole chunk)."""
+        if not self.relative and self.frame is None:
             return a
         if ref_obs is None:
             raise ValueError("this codec encodes positions relative to the observation: pass ref_obs")
@@ -164,7 +245,21 @@ class ActionCodec:
         out = a.clone()
         for start, o in self.relative.items():
             out[..., start:start + 3] = a[..., start:start + 3] + sign * ref[..., o:o + 3]
+        for start in self.framed:
+            move = self.frame.to_local if sign < 0 else self.frame.to_world
+            out[..., start:start + 3] = move(a[..., start:start + 3], ref)
         return out
+
+    def _frame_rotation(self, ref_obs: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | None:
+        """(..., 1 or T, 3, 3) the frame's rotation broadcastable against ``like`` (..., T, A), or None."""
+        if self.frame is None:
+            return None
+        if ref_obs is None:
+            raise ValueError("this codec encodes targets in the workpiece frame of the observation: pass ref_obs")
+        ref = ref_obs.to(like.dtype)
+        if ref.dim() == like.dim() - 1:
+            ref = ref.unsqueeze(-2)
+        return self.frame.rotation(ref)
 
     def encode(self, a: torch.Tensor, ref_obs: torch.Tensor | None = None) -> torch.Tensor:
         """Env actions (..., A) -> encoded (..., encoded_dim); ``ref_obs`` (..., D): the raw reference
@@ -174,18 +269,22 @@ class ActionCodec:
         a = self._shift(a, ref_obs, -1.0)
         if not self.rotvec_starts:
             return a
+        Rf = self._frame_rotation(ref_obs, a)
         parts, prev = [], 0
         for s in self.rotvec_starts:
-            parts += [a[..., prev:s], matrix_to_rot6d(axis_angle_to_matrix(a[..., s:s + 3]))]
+            R = axis_angle_to_matrix(a[..., s:s + 3])
+            if Rf is not None:
+                R = Rf.transpose(-1, -2) @ R
+            parts += [a[..., prev:s], matrix_to_rot6d(R)]
             prev = s + 3
         parts.append(a[..., prev:])
         return torch.cat(parts, dim=-1)
 
     def decode(self, e: torch.Tensor, ref_obs: torch.Tensor | None = None) -> torch.Tensor:
         """Encoded (..., encoded_dim) -> env actions (..., A); ``ref_obs`` as for :meth:`encode`."""
-        return self._shift(self._decode(e), ref_obs, +1.0)
+        return self._shift(self._decode(e, self._frame_rotation(ref_obs, e)), ref_obs, +1.0)
 
-    def _decode(self, e: torch.Tensor) -> torch.Tensor:
+    def _decode(self, e: torch.Tensor, Rf: torch.Tensor | None = None) -> torch.Tensor:
         if e.shape[-1] != self.encoded_dim:
             raise ValueError(f"expected {self.encoded_dim}-d encoded actions, got {e.shape[-1]}")
         if self.binary:
@@ -201,7 +300,8 @@ class ActionCodec:
             n = s - prev
             parts.append(e[..., j:j + n])
             j += n
-            parts.append(matrix_to_axis_angle(rot6d_to_matrix(e[..., j:j + 6])))
+            R = rot6d_to_matrix(e[..., j:j + 6])
+            parts.append(matrix_to_axis_angle(R if Rf is None else Rf @ R))
             j += 6
             prev = s + 3
         parts.append(e[..., j:])
@@ -210,7 +310,8 @@ class ActionCodec:
     def state_dict(self) -> dict:
         return {"version": VERSION, "raw_dim": self.raw_dim, "rotvec_starts": list(self.rotvec_starts),
                 "binary": {str(i): [off, on] for i, (off, on) in sorted(self.binary.items())},
-                "relative": {str(a): o for a, o in sorted(self.relative.items())}}
+                "relative": {str(a): o for a, o in sorted(self.relative.items())},
+                "frame": None if self.frame is None else self.frame.state_dict(), "framed": list(self.framed)}
 
     @classmethod
     def from_state_dict(cls, d: dict) -> "ActionCodec":
@@ -221,4 +322,5 @@ class ActionCodec:
                              f"this srdp-bench uses version {VERSION} (targets relative to the TCP): retrain")
         binary = {int(i): (float(v[0]), float(v[1])) for i, v in (d.get("binary") or {}).items()}
         relative = {int(a): int(o) for a, o in (d.get("relative") or {}).items()}
-        return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary, relative)
+        return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary, relative,
+                   PlanarFrame.from_state_dict(d.get("frame")), d.get("framed", ()))

@@ -10,7 +10,10 @@ The paper's Section "Stage-Conditioned Action Diffusion Policy":
 * :func:`transition_matrix`: the row-stochastic ``T_ij = p(s_t = j | s_{t-1} = i)`` estimated from
   demo stage sequences by counting consecutive pairs (self-transitions included) with Laplace
   (add-``smoothing``) smoothing: ``T_ij = (n_ij + a) / (sum_j n_ij + S a)``. Unlabelled steps (label
-  < 0) break the sequence; a stage never seen as a predecessor gets a uniform row.
+  < 0) break the sequence; a stage never seen as a predecessor gets a uniform row. With
+  ``ordered`` (the workflow's stages run in order: the paper's "prior knowledge of the process
+  flow") backward transitions get no count and no pseudo-count, so T has no backward mass;
+  :func:`ordered_transition` makes a T ordered after the fact (the same matrix).
 * :func:`transition_loss`: the paper's soft-label cross-entropy
   ``L_trans = -mean_n (T^T z_{t-1})^T log z_t`` (Eq. transition_loss), with the propagated prior
   ``T^T z_{t-1}`` detached by default (a target, as in soft-label CE; gradients reach ``z_t`` only).
@@ -20,9 +23,14 @@ The paper's Section "Stage-Conditioned Action Diffusion Policy":
       p_0 = softmax(logits_0)                                   (first step of an episode)
       p_t = normalise( softmax(logits_t) * (T^T p_{t-1}) )       (t >= 1)
 
-  computed in log space (``log_softmax + log(T^T p)``, then ``logsumexp``); since a smoothed T has
-  no zero entry the product never vanishes. A strongly ordered T (stages follow the workflow)
-  keeps a confident later-stage posterior from jumping back on a few ambiguous frames.
+  computed in log space (``log_softmax + log(T^T p)``, then ``logsumexp``). With an ordered T a
+  posterior that has moved on to a later stage cannot move back: measured on the coating task, a
+  smoothed T (backward entries about 1e-4 per 20 Hz step) let g_phi's confident but wrong "still
+  stabilising" frames pull the posterior back from the square hole to the pad press several times
+  per episode, and the stage-0 conditioned denoiser sent the spindle back to its waiting point each
+  time. Forward entries stay smoothed, so the filter never gets stuck on a zero. The deployed
+  filter is also ``monotone`` (:class:`StageFilter`): a stage the posterior has been sure of rules
+  out the ones before it.
 """
 
 from __future__ import annotations
@@ -72,8 +80,9 @@ class StageEmbedding(nn.Module):
 
 
 def transition_matrix(labels: Iterable[Sequence[int] | torch.Tensor], num_stages: int,
-                      smoothing: float = 1.0) -> torch.Tensor:
-    """Row-stochastic ``(S, S)`` T from per-trajectory stage sequences (Laplace smoothing ``smoothing``).
+                      smoothing: float = 1.0, ordered: bool = False) -> torch.Tensor:
+    """Row-stochastic ``(S, S)`` T from per-trajectory stage sequences (Laplace smoothing ``smoothing``,
+    and no backward transition at all when ``ordered``).
 
     ``labels``: an iterable of 1-D int sequences (one per trajectory; a single 1-D tensor is one
     trajectory). Labels < 0 (unlabelled) split a sequence; labels >= ``num_stages`` are an error.
@@ -95,9 +104,18 @@ def transition_matrix(labels: Iterable[Sequence[int] | torch.Tensor], num_stages
         ok = (a >= 0) & (b >= 0)
         counts.index_put_((a[ok], b[ok]), torch.ones(int(ok.sum()), dtype=torch.float64), accumulate=True)
     counts += smoothing
+    if ordered:
+        counts = counts.triu()
     rows = counts.sum(1, keepdim=True)
     T = torch.where(rows > 0, counts / rows.clamp(min=1e-300), torch.full_like(counts, 1.0 / num_stages))
     return T.float()
+
+
+def ordered_transition(T: torch.Tensor) -> torch.Tensor:
+    """``T`` without backward transitions (``T_ij = 0`` for ``j < i``), rows renormalised: the T that
+    :func:`transition_matrix` gives with ``ordered=True`` from the same counts."""
+    upper = torch.triu(T)
+    return upper / upper.sum(-1, keepdim=True).clamp(min=1e-30)
 
 
 def transition_loss(posterior_t: torch.Tensor, posterior_tm1: torch.Tensor, T: torch.Tensor,
@@ -127,22 +145,42 @@ def filter_step(logits: torch.Tensor, prev_posterior: torch.Tensor | None, T: to
 
 
 class StageFilter:
-    """Batched online stage posterior (no labels): call :meth:`update` with each step's logits."""
+    """Batched online stage posterior (no labels): call :meth:`update` with each step's logits.
 
-    def __init__(self, T: torch.Tensor):
+    ``monotone``: the workflow's stages run in order. Once the posterior has put more than half its
+    mass on a stage, the stages before it are ruled out for the rest of the episode (their mass is
+    set to 0 and the rest renormalised), so a run of confident but wrong "earlier stage" frames
+    cannot pull the posterior back. (An ordered T alone does not ensure that: the forward
+    recursion keeps a floor of probability on every stage, which a likelihood ratio of e^8 per
+    step brings back within a few steps.)
+    """
+
+    def __init__(self, T: torch.Tensor, monotone: bool = False):
         if T.dim() != 2 or T.shape[0] != T.shape[1]:
             raise ValueError(f"T must be square, got {tuple(T.shape)}")
         self.T = T
+        self.monotone = bool(monotone)
         self.posterior: torch.Tensor | None = None
+        self.committed: torch.Tensor | None = None   # (N,) earliest stage still possible (monotone)
 
     def reset(self) -> None:
         self.posterior = None
+        self.committed = None
 
     def update(self, logits: torch.Tensor) -> torch.Tensor:
         prev = self.posterior
         if prev is not None and prev.shape != logits.shape:
             prev = None  # the batch changed: start over
-        self.posterior = filter_step(logits, prev, self.T)
+        post = filter_step(logits, prev, self.T)
+        if self.monotone:
+            if prev is None or self.committed is None:
+                self.committed = torch.zeros(post.shape[0], dtype=torch.long, device=post.device)
+            top = post.max(-1)
+            self.committed = torch.where(top.values > 0.5, torch.maximum(self.committed, top.indices), self.committed)
+            keep = torch.arange(post.shape[-1], device=post.device) >= self.committed.unsqueeze(-1)
+            post = post * keep
+            post = post / post.sum(-1, keepdim=True).clamp(min=1e-30)
+        self.posterior = post
         return self.posterior
 
     @property
