@@ -237,11 +237,7 @@ class ActionCodec:
         actions (..., A) or (..., T, A) (one reference for the whole chunk)."""
         if not self.relative and self.frame is None:
             return a
-        if ref_obs is None:
-            raise ValueError("this codec encodes positions relative to the observation: pass ref_obs")
-        ref = ref_obs.to(a.dtype)
-        if ref.dim() == a.dim() - 1:
-            ref = ref.unsqueeze(-2)
+        ref = self._reference(ref_obs, a)
         out = a.clone()
         for start, o in self.relative.items():
             out[..., start:start + 3] = a[..., start:start + 3] + sign * ref[..., o:o + 3]
@@ -254,12 +250,15 @@ class ActionCodec:
         """(..., 1 or T, 3, 3) the frame's rotation broadcastable against ``like`` (..., T, A), or None."""
         if self.frame is None:
             return None
+        return self.frame.rotation(self._reference(ref_obs, like))
+
+    @staticmethod
+    def _reference(ref_obs: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+        """``ref_obs`` (..., D) in ``like``'s dtype, with a time axis added when ``like`` is a chunk."""
         if ref_obs is None:
-            raise ValueError("this codec encodes targets in the workpiece frame of the observation: pass ref_obs")
+            raise ValueError("this codec encodes positions relative to the observation: pass ref_obs")
         ref = ref_obs.to(like.dtype)
-        if ref.dim() == like.dim() - 1:
-            ref = ref.unsqueeze(-2)
-        return self.frame.rotation(ref)
+        return ref.unsqueeze(-2) if ref.dim() == like.dim() - 1 else ref
 
     def encode(self, a: torch.Tensor, ref_obs: torch.Tensor | None = None) -> torch.Tensor:
         """Env actions (..., A) -> encoded (..., encoded_dim); ``ref_obs`` (..., D): the raw reference
