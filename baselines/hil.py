@@ -209,7 +209,7 @@ class HILPolicy(DiffusionPolicy):
     def __init__(self, model: HILModel, normalizers, cfg, *, task: str | None = None,
                  min_hold_chunks: int | None = None, **kw):
         super().__init__(model, normalizers, cfg, **kw)
-        mc = (kw.get("payload") or {}).get("method_config") or {}
+        mc = self.method_config
         self.task = task or self.payload_meta.get("task")
         if self.task is not None:
             try:

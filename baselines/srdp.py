@@ -204,7 +204,7 @@ class SRDPPolicy(DiffusionPolicy):
                                    omega=c.encoded_index(ENV_LAYOUT.omega))
         self.stage_obs = ObsHistory(model.stage_history)
         T = model.transition.to(self.device)
-        ordered = bool(((kw.get("payload") or {}).get("method_config") or {}).get("ordered_stages", True))
+        ordered = bool(self.method_config.get("ordered_stages", True))
         if ordered:
             T = ordered_transition(T)    # checkpoints from before the option: their smoothed T, ordered
         self.filter = StageFilter(T, monotone=ordered)

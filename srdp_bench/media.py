@@ -151,9 +151,9 @@ def run(cfg: MediaConfig) -> int:
         return 0
     from srdp_bench.evaluation.video import render_device_message
 
-    why = render_device_message()
+    why = render_device_message(instead="or convert an existing MP4 with --from-video")
     if why:
-        raise MediaError(why.replace("run without --video", "or convert an existing MP4 with --from-video"))
+        raise MediaError(why)
     for t in tasks:
         if cfg.keep is not None:
             make_gif(cfg, t, expert_video(t, cfg.seed, cfg.keep / t))

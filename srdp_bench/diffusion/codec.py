@@ -241,9 +241,10 @@ class ActionCodec:
         out = a.clone()
         for start, o in self.relative.items():
             out[..., start:start + 3] = a[..., start:start + 3] + sign * ref[..., o:o + 3]
-        for start in self.framed:
+        if self.framed:
             move = self.frame.to_local if sign < 0 else self.frame.to_world
-            out[..., start:start + 3] = move(a[..., start:start + 3], ref)
+            for start in self.framed:
+                out[..., start:start + 3] = move(a[..., start:start + 3], ref)
         return out
 
     def _frame_rotation(self, ref_obs: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | None:

@@ -79,6 +79,7 @@ class DiffusionPolicy(Policy):
         self.codec = codec or ActionCodec(normalizers["action"].dim)
         self.cfg, self.name, self.device = cfg, name, torch.device(device)
         self.payload_meta = (payload or {}).get("meta", {})
+        self.method_config = dict((payload or {}).get("method_config") or {})   # the method's saved settings
         self.history = ObsHistory(cfg.obs_horizon)
         self.queue = ActionQueue()
         self.generator = torch.Generator(device=self.device)

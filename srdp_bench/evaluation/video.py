@@ -44,14 +44,15 @@ OVERLAY = (("force", "force", 1.0, "{:.1f} N"),
            ("support_force", "support force", 1.0, "{:.1f} N"))
 
 
-def render_device_message() -> str | None:
-    """None where SAPIEN can render (a Vulkan device exists), else the one-line reason."""
+def render_device_message(instead: str = "run without --video") -> str | None:
+    """None where SAPIEN can render (a Vulkan device exists), else the one-line reason, ending with
+    what to do ``instead``."""
     from srdp_bench.tasks.robots import render_device_available
 
     if render_device_available():
         return None
     return ("--video needs a Vulkan render device and SAPIEN found none (on a machine without a GPU, "
-            "scripts/install-vulkan.sh installs Mesa lavapipe, a CPU one); run without --video")
+            f"scripts/install-vulkan.sh installs Mesa lavapipe, a CPU one); {instead}")
 
 
 def make_recording_env(task: str, *, max_episode_steps: int | None = None, camera_size: int | None = None):
