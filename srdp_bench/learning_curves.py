@@ -2,7 +2,8 @@
 
 Reads each training run's periodic evaluations (``--eval-every-epochs``: ``summary.json`` when the
 run has finished, else the resumable ``last.pt``) and plots, per run, the average stage success,
-the average transition success and each stage's success against optimizer steps. It prints the
+the average transition success and each stage's success against optimizer steps (up to three
+panels a row, each titled with the run's policy, task and folder name). It prints the
 same numbers as a Markdown table, for docs/training.md.
 """
 
@@ -17,11 +18,11 @@ import tyro
 
 
 def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
-    """(label "policy/task", the run's evaluation records) from ``summary.json`` or ``last.pt``."""
+    """(label "policy/task (folder name)", the run's evaluation records) from ``summary.json`` or ``last.pt``."""
     summary = run_dir / "summary.json"
     if summary.is_file():
         s = json.loads(summary.read_text())
-        return f"{s['policy']}/{s['task']}", list(s.get("evals") or [])
+        return f"{s['policy']}/{s['task']} ({run_dir.name})", list(s.get("evals") or [])
     last = run_dir / "last.pt"
     if not last.is_file():
         raise FileNotFoundError(f"{run_dir}: no summary.json or last.pt (not a training run folder)")
@@ -29,7 +30,7 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
 
     p = torch.load(last, map_location="cpu", weights_only=False)
     cfg = p["meta"]["train_config"]
-    return f"{cfg['policy']}/{cfg['task']}", list(p["train_state"]["eval_history"])
+    return f"{cfg['policy']}/{cfg['task']} ({run_dir.name})", list(p["train_state"]["eval_history"])
 
 
 def table(label: str, evals: list[dict]) -> str:
@@ -54,8 +55,12 @@ def plot(runs: list[tuple[str, list[dict]]], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(runs), figsize=(5.5 * len(runs), 3.8), squeeze=False)
-    for ax, (label, evals) in zip(axes[0], runs):
+    cols = min(len(runs), 3)
+    rows = -(-len(runs) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.8 * rows), squeeze=False)
+    for ax in axes.flat[len(runs):]:
+        ax.set_visible(False)
+    for ax, (label, evals) in zip(axes.flat, runs):
         steps = [e["step"] for e in evals]
         for key, style in (("success/average", "k-o"), ("transition/average", "k--s")):
             ax.plot(steps, [e["scalars"][key] for e in evals], style, label=key.replace("/", " "), lw=2)

@@ -55,7 +55,7 @@ from srdp_bench.diffusion.policy import DiffusionPolicy, bare_env_id
 RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every", "progress",
                       "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos")
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
-POSITION_TARGETS = ("tcp", "workpiece", "world")
+POSITION_TARGETS = ("tcp", "workpiece", "workpiece-tcp-z", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
 TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
 TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
@@ -102,7 +102,8 @@ class TrainConfig:
     position_targets: str = "tcp"
     """tcp: position targets relative to the arm's current TCP (from the observation); workpiece: in
     the horizontal frame of the workpiece pose the task publishes, rotations and the observation's
-    TCP and object positions too; world: absolute"""
+    TCP and object positions too; workpiece-tcp-z: as workpiece, but each target's height relative to
+    its arm's TCP; world: absolute"""
     norm_quantile: float = 0.005
     """normaliser bounds at this quantile and 1 - it (outliers excluded); 0: min and max"""
     obs_clamp: float = 1.5
@@ -226,22 +227,25 @@ class MethodTrainer:
         return {0: "left", 3: "right"}
 
     def codec(self, cfg: TrainConfig, ds: DemoDataset) -> ActionCodec:
-        relative, frame, framed = {}, None, ()
-        if cfg.position_targets in ("tcp", "workpiece"):
+        relative, frame, framed, height_relative = {}, None, (), {}
+        if cfg.position_targets != "world":
             layout, workpiece = task_state_facts(cfg.task)
             state_dim = max(stop for _, stop in layout.values())
             if ds.obs_dim != state_dim:
                 raise ValueError(f"the demos' observations have {ds.obs_dim} values, the {cfg.task} task's state "
                                  f"{state_dim}: regenerate the demos")
+            tcp_at = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
             if cfg.position_targets == "tcp":
-                relative = {start: layout[TCP_KEYS[arm]][0] for start, arm in self.relative_targets(cfg).items()}
+                relative = tcp_at
             else:
                 frame = workpiece_frame(layout, workpiece)
-                framed = tuple(self.relative_targets(cfg))
+                framed = tuple(tcp_at)
+                if cfg.position_targets == "workpiece-tcp-z":
+                    height_relative = tcp_at
         binary = cfg.binary_dims
         if binary is None:
             binary = tuple(i for i in TOOL_MODE_DIMS if torch.unique(ds.actions[:, i]).numel() >= 2)
-        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative, frame, framed)
+        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative, frame, framed, height_relative)
 
     def fit_normalizers(self, cfg: TrainConfig, ds: DemoDataset, codec: ActionCodec) -> dict[str, MinMaxNormalizer]:
         """Observation and (encoded) action bounds at ``norm_quantile``; binary commands keep their two

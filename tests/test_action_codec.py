@@ -236,3 +236,34 @@ def test_the_trainer_builds_the_workpiece_frame_from_what_each_task_publishes():
         assert codec.frame.pose_index == layout[key][0] and codec.framed == (0, 3) and not codec.relative
         points = {layout[k][0] for k in ("extra/left_tcp_pose", "extra/right_tcp_pose")}
         assert points < set(codec.frame.obs_points) and layout[key][0] not in codec.frame.obs_points
+        assert not codec.height_relative
+        hybrid = get_trainer("dp").codec(TrainConfig(task=task, position_targets="workpiece-tcp-z", binary_dims=(15,)),
+                                         demos)
+        assert hybrid.framed == (0, 3) and hybrid.height_relative == {
+            0: layout["extra/left_tcp_pose"][0], 3: layout["extra/right_tcp_pose"][0]}
+
+
+def test_heights_relative_to_the_tcp_round_trip_and_follow_the_tool_not_the_world():
+    """``workpiece-tcp-z``: horizontal targets in the workpiece frame, heights as offsets from the arm's
+    TCP; the same press ("3 mm below the tool") is one encoded number at any tool height."""
+    from srdp_bench.diffusion.codec import PlanarFrame
+
+    g = torch.Generator().manual_seed(7)
+    frame = PlanarFrame(POSE, (LEFT, RIGHT, VAC))
+    codec = ActionCodec(18, (6, 9), {15: (0.0, 1.0)}, frame=frame, framed=(0, 3), height_relative={0: LEFT, 3: RIGHT})
+    a, obs = _framed_chunk(g, 0.05, [0.01, 0.02, 0.2])
+    enc = codec.encode(a, obs)
+    back = codec.decode(enc, obs)
+    assert torch.allclose(back[..., :6], a[..., :6], atol=1e-6) and torch.equal(back[..., 12:], a[..., 12:])
+    assert torch.allclose(enc[..., 2], a[..., 2] - obs[:, None, LEFT + 2], atol=1e-6)
+    assert torch.allclose(enc[..., 5], a[..., 5] - obs[:, None, RIGHT + 2], atol=1e-6)
+    plain, _ = _framed_codec()
+    assert torch.allclose(enc[..., :2], plain.encode(a, obs)[..., :2], atol=1e-6)
+    lower_a, lower_obs = a.clone(), obs.clone()
+    lower_a[..., 2] -= 0.05
+    lower_obs[:, LEFT + 2] -= 0.05                     # the tool and its target 5 cm lower
+    assert torch.allclose(codec.encode(lower_a, lower_obs), enc, atol=1e-6)
+    again = ActionCodec.from_state_dict(codec.state_dict())
+    assert again.height_relative == {0: LEFT, 3: RIGHT} and torch.allclose(again.decode(enc, obs), back)
+    with pytest.raises(ValueError, match="not a framed triplet"):
+        ActionCodec(18, (6, 9), frame=frame, framed=(0,), height_relative={3: RIGHT})

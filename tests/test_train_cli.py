@@ -145,5 +145,6 @@ def test_learning_curves_read_a_runs_evaluations_and_name_a_folder_that_is_not_o
     assert learning_curves.main([str(run), "--out", str(tmp_path / "c.png")]) == 0
     text = capsys.readouterr().out
     assert "| 200 | 2 | 0.25 | 0.50 | 0.50 | 0.00 |" in text and (tmp_path / "c.png").stat().st_size > 1000
+    assert "**dp/coating (run)**" in text          # runs of one policy and task tell apart by folder
     assert learning_curves.main([str(tmp_path)]) == 2
     assert "not a training run folder" in capsys.readouterr().err

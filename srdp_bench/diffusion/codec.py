@@ -40,6 +40,12 @@ with TCP-relative targets. The frame's vertical offset is left out on purpose: t
 sits on a compliant mount, and a target that followed the mount's deflection would press harder
 the more it pressed. The same frame localises the observation (see
 :class:`~srdp_bench.diffusion.normalizer.MinMaxNormalizer`'s ``frame``).
+
+A framed triplet's *height* can be made relative to the arm instead (``height_relative``: framed
+start -> state index of the TCP position whose z is subtracted): horizontal targets stay in the
+workpiece frame, where they do not drift, and the height becomes "this many mm below the tool", the
+quantity that sets the contact force through the compliant mount and the arm's stiffness. In the
+workpiece frame alone the height is a world z spread over the approach's 0.1 m range.
 """
 
 from __future__ import annotations
@@ -180,7 +186,8 @@ class ActionCodec:
 
     def __init__(self, raw_dim: int, rotvec_starts: Sequence[int] = (),
                  binary: dict[int, tuple[float, float]] | None = None, relative: dict[int, int] | None = None,
-                 frame: PlanarFrame | None = None, framed: Sequence[int] = ()):
+                 frame: PlanarFrame | None = None, framed: Sequence[int] = (),
+                 height_relative: dict[int, int] | None = None):
         starts = sorted(int(s) for s in rotvec_starts)
         if any(s < 0 or s + 3 > raw_dim for s in starts) or any(b - a < 3 for a, b in zip(starts, starts[1:])):
             raise ValueError(f"rotvec triplets at {starts} do not fit a {raw_dim}-d action without overlap")
@@ -196,6 +203,10 @@ class ActionCodec:
             if a < 0 or a + 3 > raw_dim or a in self.relative or any(s < a + 3 and a < s + 3 for s in starts):
                 raise ValueError(f"framed position triplet at {a} is outside the action, relative, or overlaps "
                                  f"a rotation triplet")
+        self.height_relative = {int(a): int(o) for a, o in (height_relative or {}).items()}
+        for a, o in self.height_relative.items():
+            if a not in self.framed or o < 0:
+                raise ValueError(f"height-relative triplet at {a} (observation index {o}) is not a framed triplet")
         self.raw_dim, self.rotvec_starts = int(raw_dim), tuple(starts)
         self.encoded_dim = self.raw_dim + 3 * len(starts)
         self.binary: dict[int, tuple[float, float]] = {}
@@ -210,7 +221,7 @@ class ActionCodec:
     @classmethod
     def fit(cls, actions: torch.Tensor, rotvec_starts: Sequence[int] = (), binary_dims: Sequence[int] = (),
             relative: dict[int, int] | None = None, frame: PlanarFrame | None = None,
-            framed: Sequence[int] = ()) -> "ActionCodec":
+            framed: Sequence[int] = (), height_relative: dict[int, int] | None = None) -> "ActionCodec":
         """Codec for demo ``actions`` (N, A): each binary dimension's ``(off, on)`` is its (min, max) there.
 
         A binary dimension must take at least two values; values between them (the expert's gripper
@@ -223,7 +234,7 @@ class ActionCodec:
                 raise ValueError(f"action dimension {i} is constant in the demos ({vals.tolist()}); "
                                  f"it cannot be a binary dimension")
             binary[int(i)] = (float(vals[0]), float(vals[-1]))
-        return cls(actions.shape[-1], rotvec_starts, binary, relative, frame, framed)
+        return cls(actions.shape[-1], rotvec_starts, binary, relative, frame, framed, height_relative)
 
     def encoded_index(self, i: int) -> int:
         """Index in the encoded action of env-action dimension ``i`` (not inside a rotation triplet)."""
@@ -233,7 +244,8 @@ class ActionCodec:
 
     def _shift(self, a: torch.Tensor, ref_obs: torch.Tensor | None, sign: float) -> torch.Tensor:
         """``a`` with each relative triplet moved by ``sign`` times its reference position and each
-        framed triplet taken into (sign -1) or out of (+1) the frame; ``ref_obs`` is (..., D) for
+        framed triplet taken into (sign -1) or out of (+1) the frame, its height relative to its
+        reference TCP's where ``height_relative`` says so; ``ref_obs`` is (..., D) for
         actions (..., A) or (..., T, A) (one reference for the whole chunk)."""
         if not self.relative and self.frame is None:
             return a
@@ -242,9 +254,18 @@ class ActionCodec:
         for start, o in self.relative.items():
             out[..., start:start + 3] = a[..., start:start + 3] + sign * ref[..., o:o + 3]
         if self.framed:
-            move = self.frame.to_local if sign < 0 else self.frame.to_world
             for start in self.framed:
-                out[..., start:start + 3] = move(a[..., start:start + 3], ref)
+                p = a[..., start:start + 3]
+                o = self.height_relative.get(start)
+                if sign < 0:
+                    p = self.frame.to_local(p, ref)
+                    if o is not None:
+                        p = torch.cat([p[..., :2], p[..., 2:] - ref[..., o + 2:o + 3]], dim=-1)
+                else:
+                    if o is not None:
+                        p = torch.cat([p[..., :2], p[..., 2:] + ref[..., o + 2:o + 3]], dim=-1)
+                    p = self.frame.to_world(p, ref)
+                out[..., start:start + 3] = p
         return out
 
     def _frame_rotation(self, ref_obs: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | None:
@@ -311,7 +332,8 @@ class ActionCodec:
         return {"version": VERSION, "raw_dim": self.raw_dim, "rotvec_starts": list(self.rotvec_starts),
                 "binary": {str(i): [off, on] for i, (off, on) in sorted(self.binary.items())},
                 "relative": {str(a): o for a, o in sorted(self.relative.items())},
-                "frame": None if self.frame is None else self.frame.state_dict(), "framed": list(self.framed)}
+                "frame": None if self.frame is None else self.frame.state_dict(), "framed": list(self.framed),
+                "height_relative": {str(a): o for a, o in sorted(self.height_relative.items())}}
 
     @classmethod
     def from_state_dict(cls, d: dict) -> "ActionCodec":
@@ -323,4 +345,5 @@ class ActionCodec:
         binary = {int(i): (float(v[0]), float(v[1])) for i, v in (d.get("binary") or {}).items()}
         relative = {int(a): int(o) for a, o in (d.get("relative") or {}).items()}
         return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary, relative,
-                   PlanarFrame.from_state_dict(d.get("frame")), d.get("framed", ()))
+                   PlanarFrame.from_state_dict(d.get("frame")), d.get("framed", ()),
+                   {int(a): int(o) for a, o in (d.get("height_relative") or {}).items()})
