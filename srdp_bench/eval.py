@@ -5,6 +5,7 @@
     python -m srdp_bench.eval --compare dp,hil,acp,srdp --task coating --out runs/compare
     python -m srdp_bench.eval --ablation --task all --out runs/ablation
     python -m srdp_bench.eval merge --out runs/dp          # after --shard i/n runs
+    python -m srdp_bench.eval --policy dp --task all --executor ray --ray-address auto --workers 16 --out runs/dp
     python -m srdp_bench.eval --policy expert --task coating --quick --video 1 --out runs/v
 
 Outputs per run directory (one task x one policy; ``DIR`` for one task, ``DIR/<task>`` for
@@ -15,14 +16,15 @@ Outputs per run directory (one task x one policy; ``DIR`` for one task, ``DIR/<t
 the cause, for an unknown policy, task or protocol, bad flags (empty ``--seeds`` included), a
 missing, corrupt or directory checkpoint, an unusable ``--out`` (a file, under a file, not
 writable, or holding an earlier run without ``--resume``/``--overwrite``), a corrupt results file,
-a resume that does not match (the message lists what differs), or ``--video`` without a render
-device. Ctrl-C stops the run with the
+a resume that does not match (the message lists what differs), ``--video`` without a render
+device, or ``--executor ray`` without Ray installed. Ctrl-C stops the run with the
 rows written so far kept (exit status 130).
 Everything else lives in :mod:`srdp_bench.evaluation`; the user guide is ``docs/evaluation.md``.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import sys
@@ -33,6 +35,7 @@ from typing import Optional
 import tyro
 
 ABLATION_POLICIES = ("srdp", "srdp-no-stage", "srdp-no-rough", "srdp-no-feas")
+EXECUTORS = ("local", "ray")
 
 
 @dataclass
@@ -64,7 +67,11 @@ class EvalConfig:
     shard: Optional[str] = None
     """i/n: run only every n-th planned episode starting at i, into a shard file (then: merge)"""
     workers: int = 1
-    """run N shard processes and merge them"""
+    """run N shard processes and merge them (with --executor ray: N Ray actors)"""
+    executor: str = "local"
+    """where episodes run: local (this process, or --workers shard processes) or ray (actors on a Ray cluster)"""
+    ray_address: Optional[str] = None
+    """with --executor ray: the cluster to join, auto or HOST:PORT (default: start a local one)"""
     compare: Optional[str] = None
     """comma-separated policies: run (or read) each under --out/<policy>/ and write comparison tables/plots"""
     ablation: bool = False
@@ -133,6 +140,17 @@ def _child_args(cfg: EvalConfig, policy: str, out: Path, protocol: str, retry: i
     return args
 
 
+def _import_plugins(mods) -> None:
+    """Import each ``--plugin`` module (:class:`UsageError` naming the one that fails)."""
+    for mod in mods:
+        try:
+            importlib.import_module(mod)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001 - sys.exit in a plugin included
+            raise UsageError(f"--plugin {mod!r} failed to import: {type(exc).__name__}: {exc}") from None
+
+
 def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError):
     """The policy for run ``sp`` in ``env`` (after checking the run's workflow against the env)."""
     from srdp_bench.evaluation.runner import TaskInfo
@@ -151,6 +169,74 @@ def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadErro
         raise
     except BaseException as exc:  # noqa: BLE001 - e.g. no expert for this task, a checkpoint given to it, sys.exit
         raise UsageError(f"cannot build policy {name!r} for task {sp.task!r}: {type(exc).__name__}: {exc}") from None
+
+
+def _check_builds(name: str, specs) -> None:
+    """Build (and close) each run's env and policy here, so that a bad checkpoint or workflow fails
+    before any worker starts."""
+    from srdp_bench.evaluation.runner import make_task_env
+    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, make_policy
+
+    for sp in specs:
+        env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
+        try:
+            _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError)
+        finally:
+            env.close()
+
+
+def _actor_build(name: str, plugins: tuple[str, ...], sp):
+    """``(env, policy)`` of run ``sp`` on a Ray actor, built as in this process (the plugins imported
+    first); :class:`UsageError` with a one-line message when they do not build."""
+    from srdp_bench.evaluation.runner import make_task_env
+    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, make_policy
+
+    _import_plugins(plugins)
+    try:
+        env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
+    except Exception as exc:  # noqa: BLE001 - told to the driver in one line
+        raise UsageError(f"cannot make the env of task {sp.task!r}: {type(exc).__name__}: {exc}") from None
+    try:
+        return env, _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError)
+    except BaseException:
+        env.close()
+        raise
+
+
+def _run_on_ray(cfg: EvalConfig, specs: dict, *, resume: bool, retry: int) -> None:
+    """Every policy's planned episodes on Ray actors (:mod:`srdp_bench.evaluation.ray_executor`); the
+    rows go to each run's ``episodes.jsonl``, sorted into protocol order at the end as after ``--workers``."""
+    from srdp_bench.evaluation import ray_executor as RX
+    from srdp_bench.evaluation import rows as R
+    from srdp_bench.evaluation import session as S
+
+    work = {p: [sp for sp in sps if S.todo(sp, resume=resume, retry_errors=retry)] for p, sps in specs.items()}
+    for p, sps in specs.items():
+        if resume and not work[p]:
+            for sp in sps:
+                S.prepare(sp, resume=True)
+    if not any(work.values()):
+        return
+    for p, runs in work.items():
+        _check_builds(p, runs)       # fail here, before the cluster and in no actor, on a bad checkpoint or workflow
+    try:
+        with RX.cluster(cfg.ray_address) as ray:
+            for p, runs in work.items():
+                if not runs:
+                    continue
+                for sp in specs[p]:
+                    S.prepare(sp, resume=resume, overwrite=cfg.overwrite)
+                build = functools.partial(_actor_build, p, tuple(cfg.plugin))
+                for sp in runs:
+                    missing = S.todo(sp, resume=resume, retry_errors=retry)
+                    with RX.ActorPool(ray, sp, build, cfg.workers, progress=cfg.progress) as pool:
+                        S.run_spec_with(sp, pool.run, missing, sp.run_dir / R.ROWS_FILE, retry_errors=retry)
+                    R.merge_dir(sp.run_dir)
+                    if pool.lost:
+                        _say(f"{sp.run_dir}: {pool.lost} Ray actor(s) died during an episode (their episodes' "
+                             f"rows list them in earlier_errors)")
+    except RX.RayExecutorError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def _to_record(sp, missing, n: int) -> list:
@@ -184,13 +270,7 @@ def run_main(cfg: EvalConfig) -> int:
     from srdp_bench.evaluation import session as S
     from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, available_policies, make_policy
 
-    for mod in cfg.plugin:
-        try:
-            importlib.import_module(mod)
-        except KeyboardInterrupt:
-            raise
-        except BaseException as exc:  # noqa: BLE001 - sys.exit in a plugin included
-            raise UsageError(f"--plugin {mod!r} failed to import: {type(exc).__name__}: {exc}") from None
+    _import_plugins(cfg.plugin)
     proto_name = cfg.protocol or ("ablation" if cfg.ablation else "paper")
     try:
         proto = P.load_protocol(proto_name, cfg.protocol_file)
@@ -205,6 +285,22 @@ def run_main(cfg: EvalConfig) -> int:
         raise UsageError("--workers must be >= 1")
     if shard and cfg.workers > 1:
         raise UsageError("--shard and --workers > 1 exclude each other (the workers are the shards)")
+    if cfg.executor not in EXECUTORS:
+        raise UsageError(f"unknown executor {cfg.executor!r}; valid: {', '.join(EXECUTORS)}")
+    if cfg.ray_address and cfg.executor != "ray":
+        raise UsageError("--ray-address names the cluster of --executor ray; give --executor ray too")
+    if cfg.executor == "ray":
+        if shard:
+            raise UsageError("--shard and --executor ray exclude each other (the Ray actors share out the episodes)")
+        if cfg.video:
+            raise UsageError("--video records in this process; run it without --executor ray")
+        from srdp_bench import MissingExtraError
+        from srdp_bench.evaluation.ray_executor import import_ray
+
+        try:
+            import_ray()
+        except MissingExtraError as exc:
+            raise UsageError(str(exc)) from None
     if cfg.retry_errors < 0:
         raise UsageError(f"--retry-errors must be >= 0, got {cfg.retry_errors}")
     if cfg.overwrite and cfg.resume:
@@ -288,15 +384,12 @@ def run_main(cfg: EvalConfig) -> int:
                 if p not in known:
                     raise UsageError(str(UnknownPolicyError(f"unknown policy {p!r}; valid: {', '.join(known)}")))
 
-    for p in policies:
+    if cfg.executor == "ray":
+        _run_on_ray(cfg, specs, resume=resume, retry=retry)
+    for p in policies if cfg.executor == "local" else ():      # this process, or --workers shard processes
         todo_total = sum(len(S.todo(sp, resume=resume, retry_errors=retry)) for sp in specs[p])
         if cfg.workers > 1 and todo_total:
-            for sp in specs[p]:     # fail here, not in every worker, on a bad checkpoint or workflow
-                env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
-                try:
-                    _build_policy(p, env, sp, make_policy, UnknownPolicyError, PolicyLoadError)
-                finally:
-                    env.close()
+            _check_builds(p, specs[p])     # fail here, not in every worker, on a bad checkpoint or workflow
             for sp in specs[p]:
                 S.prepare(sp, resume=resume, overwrite=cfg.overwrite)
             n = min(cfg.workers, todo_total)

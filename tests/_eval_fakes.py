@@ -6,6 +6,9 @@ Policies (``--plugin _eval_fakes`` with ``tests/`` on PYTHONPATH in subprocesses
 * ``test-slow``: ``test-hold`` plus a short sleep per step (for kill-and-resume).
 * ``test-raise``: ``test-hold`` that raises at step 3 of every episode with an odd seed.
 * ``test-ckpt``: needs a checkpoint file whose text is ``ok``; else PolicyLoadError naming it.
+* ``test-die``: ``test-hold`` whose process exits (``os._exit``, as a killed Ray actor) at step 3 of
+  seed 942 the first time and of seed 943 every time; each ``reset(seed)`` appends the seed to
+  ``$SRDP_TEST_DIE_DIR/runs.txt`` (the folder also holds the "died once" marker).
 
 ``ScriptedEnv`` mimics the task env's info contract without physics: each stage lasts a fixed
 number of steps and ends with a scripted outcome; the transition into a stage is judged one step
@@ -14,6 +17,7 @@ after the previous stage ended, with a scripted outcome.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,6 +91,30 @@ def _ckpt(env, task, checkpoint):
     if Path(checkpoint).read_text().strip() != "ok":
         raise PolicyLoadError(f"checkpoint {checkpoint} is corrupt (expected the text 'ok')")
     return HoldPolicy(env)
+
+
+DIE_DIR_VAR = "SRDP_TEST_DIE_DIR"
+DIE_ONCE, DIE_ALWAYS = 942, 943
+
+
+class DyingPolicy(HoldPolicy):
+    def reset(self, seed=None):
+        super().reset(seed)
+        with open(Path(os.environ[DIE_DIR_VAR]) / "runs.txt", "a") as f:
+            f.write(f"{seed}\n")
+
+    def act(self, obs):
+        if self.steps == 2:             # this is the 3rd act
+            marker = Path(os.environ[DIE_DIR_VAR]) / f"died-{self.seed}"
+            if self.seed == DIE_ALWAYS or (self.seed == DIE_ONCE and not marker.exists()):
+                marker.touch()
+                os._exit(1)
+        return super().act(obs)
+
+
+@register_policy("test-die")
+def _die(env, task, checkpoint):
+    return DyingPolicy(env)
 
 
 # ---------------------------------------------------------------------------- scripted env

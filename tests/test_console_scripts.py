@@ -105,10 +105,12 @@ def test_extras_and_pins():
     core = [d.replace(" ", "") for d in project["dependencies"]]
     for name in ("torch", "mani-skill", "sapien"):
         assert any(re.fullmatch(rf"{name}==\d+(\.\d+)*", d) for d in core), f"{name} must be pinned exactly"
-    assert not any(d.startswith(("tensorboard", "pyarrow")) for d in core), "the core install stays lean"
+    assert not any(d.startswith(("tensorboard", "pyarrow", "ray")) for d in core), "the core install stays lean"
     extras = project["optional-dependencies"]
     assert any(d.startswith("tensorboard") for d in extras["train"])
     assert any(d.startswith("pyarrow") for d in extras["export"])
-    for need in ("pytest", "tensorboard", "pyarrow"):
+    assert any(re.fullmatch(r"ray==\d+(\.\d+)*", d.replace(" ", "")) for d in extras["distributed"]), \
+        "every node of a Ray cluster runs the same Ray: pin it exactly"
+    for need in ("pytest", "tensorboard", "pyarrow", "ray"):
         assert any(d.startswith(need) for d in extras["test"]), f"the test extra needs {need}"
     assert not any("torch" in d for group in extras.values() for d in group), "no extra may pull another torch"

@@ -7,6 +7,7 @@
 * :mod:`.tables` — Markdown tables (paper layout); :mod:`.plots` — PNG figures.
 * :mod:`.session` — run directories: fresh/resume, manifests, worker processes, final outputs.
 * :mod:`.video` — MP4 recording of the first episodes (``--video N``) with the process overlay.
+* :mod:`.ray_executor` — episodes on Ray actors (``--executor ray``; extra ``distributed``).
 
 Library entry points for training code: ``runner.evaluate_policy`` and ``metrics.summarize``.
 """

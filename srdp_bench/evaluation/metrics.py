@@ -17,8 +17,8 @@ number of error rows among its episodes.
   has chamfers), ``violations`` (per stage and over all process stages), ``process`` (pooled
   commanded/achieved statistics), ``timing``; all over every row, error rows with what they
   recorded before the error;
-* ``errors`` (one entry per error row), ``retried`` (rows that ended in an error before a
-  ``--resume`` ran them again: their ``earlier_errors``).
+* ``errors`` (one entry per error row), ``retried`` (rows that ended in an error, or lost their Ray
+  actor, before they ran again: their ``earlier_errors``).
 
 ``RATE = {"mean", "std", "n", "ci95": [lo, hi], "k", "groups", "errors"}``: ``mean`` is the mean
 over groups of each group's rate (the paper's convention), ``std`` the sample standard deviation

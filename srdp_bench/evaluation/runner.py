@@ -286,10 +286,7 @@ def run_episode(env, policy, episode: Episode, *, task_info: TaskInfo | None = N
     wf = info_t.workflow_indices(workflow)
     wf_set = set(wf)
     monitor = ProcessMonitor(info_t, _action_indices())
-    row: dict = {"schema": ROW_SCHEMA, "task": episode.task, "group": episode.group, "trial": episode.trial,
-                 "seed": episode.seed, **(meta or {}), "env_id": info_t.env_id, "task_version": info_t.version,
-                 "workflow": [names[i] for i in wf], "skipped": [names[i] for i in range(S) if i not in wf_set],
-                 "status": "ok", "error": None}
+    row = _row_head(episode, info_t, wf, meta)
     prompted: dict[int, str] = {}
     end_step: dict[int, int] = {}
     snap_ra: dict[str, list[float]] = {}
@@ -384,6 +381,30 @@ def run_episode(env, policy, episode: Episode, *, task_info: TaskInfo | None = N
     row["terminated"], row["truncated"] = term, trunc
     _finish_row(row, info, info_t, wf, prompted, end_step, trans_events, monitor, initial_ra, snap_ra,
                 initial_chamfer, snap_chamfer)
+    return row
+
+
+def _row_head(episode: Episode, ti: TaskInfo, wf: list[int], meta: dict | None) -> dict:
+    """The row's identity, provenance and workflow fields, status ``ok``."""
+    names, wf_set = ti.stage_names, set(wf)
+    return {"schema": ROW_SCHEMA, "task": episode.task, "group": episode.group, "trial": episode.trial,
+            "seed": episode.seed, **(meta or {}), "env_id": ti.env_id, "task_version": ti.version,
+            "workflow": [names[i] for i in wf], "skipped": [names[i] for i in range(len(names)) if i not in wf_set],
+            "status": "ok", "error": None}
+
+
+def lost_episode_row(episode: Episode, task_info: TaskInfo, *, workflow: Iterable[str] | None = None,
+                     meta: dict | None = None, where: str, error: BaseException, wall_s: float) -> dict:
+    """The error row of an episode that returned no row because the process running it died (the
+    Ray executor's lost actor): the keys of :func:`run_episode`'s error row at ``env.reset``, with
+    ``error.step`` null (unknown) and ``steps`` 0; ``wall_s`` in seconds."""
+    wf = task_info.workflow_indices(workflow)
+    row = _row_head(episode, task_info, wf, meta)
+    row["status"] = "error"
+    row["error"] = {"where": where, "step": None, "type": type(error).__name__,
+                    "message": " ".join(str(error).split())[:2000], "traceback": []}
+    row.update(wall_s=round(float(wall_s), 3), steps=0, sim_time_s=0.0, terminated=False, truncated=False)
+    _finish_row(row, None, task_info, wf, {}, {}, {}, None, {}, {}, None, None)
     return row
 
 

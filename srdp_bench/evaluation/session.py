@@ -18,6 +18,8 @@ its hash, protocol and version, workflow, prompting, step limit, task version, t
   :func:`finalize`) folds the shards in.
 * ``--workers N``: :func:`run_workers` starts N ``--shard i/N`` processes of the same command,
   shows one progress bar over their shard files, then merges.
+* ``--executor ray``: :func:`run_spec_with` with the ``run`` of
+  :class:`srdp_bench.evaluation.ray_executor.ActorPool`; rows append to ``episodes.jsonl`` here.
 """
 
 from __future__ import annotations
@@ -266,7 +268,7 @@ def prepare(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None
     return target
 
 
-def _earlier_errors(row: dict) -> list[dict]:
+def earlier_errors(row: dict) -> list[dict]:
     """The errors of ``row`` and of the attempts before it, without tracebacks."""
     err = row.get("error") or {}
     return [*row.get("earlier_errors", []),
@@ -279,21 +281,31 @@ def run_spec(spec: RunSpec, policy, env, episodes: list[Episode], rows_file: Pat
     row was an error is run up to ``retry_errors`` times, until it gives an ``ok`` row."""
     from .runner import run_episodes
 
+    def run(pending: list[Episode], on_row) -> None:
+        run_episodes(env, policy, pending, workflow=spec.workflow, prompting=spec.prompting, meta=spec.row_meta(),
+                     progress=progress, on_row=on_row, desc=f"{spec.task}/{spec.policy}",
+                     max_steps=spec.max_episode_steps)
+
+    return run_spec_with(spec, run, episodes, rows_file, retry_errors=retry_errors)
+
+
+def run_spec_with(spec: RunSpec, run, episodes: list[Episode], rows_file: Path, *, retry_errors: int = 0) -> list[dict]:
+    """:func:`run_spec` for any executor: ``run(pending, on_row)`` runs the episodes ``pending`` (in
+    any order) and calls ``on_row`` with each row as soon as it exists; each is appended to
+    ``rows_file`` (:func:`srdp_bench.evaluation.rows.append_row`) before the next is taken."""
     earlier = {k: r for k, r in latest_rows(spec.run_dir).items() if r.get("status") != "ok"} if retry_errors else {}
     latest: dict = {}
 
     def record(row: dict) -> None:
         old = earlier.get(R.row_key(row))
-        if old is not None:
-            row["earlier_errors"] = _earlier_errors(old)
+        if old is not None:         # before any errors the executor itself recorded (a lost Ray actor)
+            row["earlier_errors"] = [*earlier_errors(old), *row.get("earlier_errors", [])]
         R.append_row(rows_file, row)
         latest[R.row_key(row)] = row
 
     pending = list(episodes)
     for _ in range(max(retry_errors, 1)):
-        run_episodes(env, policy, pending, workflow=spec.workflow, prompting=spec.prompting, meta=spec.row_meta(),
-                     progress=progress, on_row=record, desc=f"{spec.task}/{spec.policy}",
-                     max_steps=spec.max_episode_steps)
+        run(pending, record)
         pending = [e for e in pending if e.key() in earlier and latest[e.key()].get("status") != "ok"]
         if not pending:
             break
