@@ -32,7 +32,7 @@ from typing import Callable
 from srdp_bench import MissingExtraError
 
 from .protocol import Episode
-from .runner import lost_episode_row, run_episode, running_postfix
+from .runner import advance_bar, lost_episode_row, run_episode
 from .session import RunSpec, earlier_errors
 
 INSTALL_HINT = "pip install 'srdp-bench[distributed]'"
@@ -214,9 +214,7 @@ class ActorPool:
                     row["earlier_errors"] = losses[key]
                 on_row(row)
                 rows.append(row)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(running_postfix(rows), refresh=False)
+                advance_bar(bar, rows)
         finally:
             if bar is not None:
                 bar.close()

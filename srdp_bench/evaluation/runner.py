@@ -499,13 +499,18 @@ def run_episodes(env, policy, episodes: list[Episode], *, workflow: Iterable[str
             rows.append(row)
             if on_row is not None:
                 on_row(row)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(running_postfix(rows), refresh=False)
+            advance_bar(bar, rows)
     finally:
         if own_bar is not None:
             own_bar.close()
     return rows
+
+
+def advance_bar(bar, rows: list[dict]) -> None:
+    """One more episode on the progress ``bar`` (None: no bar), with the running figures of ``rows``."""
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix(running_postfix(rows), refresh=False)
 
 
 def running_postfix(rows: list[dict]) -> dict:
