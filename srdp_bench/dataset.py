@@ -4,6 +4,8 @@ Reads the files ``python -m srdp_bench.demos`` writes (``<task>_expert.h5`` + ``
 trajectory group ``traj_k`` the flat state observations ``obs`` (T+1, D) (entry 0 = the reset
 observation), ``actions`` (T, A) and, when present, the labels aligned with ``obs``: ``stage``
 (T+1,), ``activity`` (T+1, S), ``process`` (T+1, K). Everything is held in memory (a few MB).
+A noise-injected trajectory (``demos --noise-mm``) also has ``expert_actions`` (T, A), the
+expert's own commands; they replace ``actions`` as the training targets.
 
 A window is one control step ``t`` in ``0..T-1`` of one trajectory (the paper's A_t starts at t):
 
@@ -125,9 +127,11 @@ class DemoDataset:
                         raise ValueError(f"{p}:{key}: obs must be one flat array (record with obs_mode='state')")
                     if not isinstance(g.get("actions"), h5py.Dataset):
                         raise ValueError(f"{p}:{key}: no actions dataset")
+                    # noise-injected demonstrations: the labels are the expert's own commands
+                    a_key = "expert_actions" if isinstance(g.get("expert_actions"), h5py.Dataset) else "actions"
                     try:
                         o = np.asarray(g["obs"][()], dtype=np.float32)
-                        a = np.asarray(g["actions"][()], dtype=np.float32)
+                        a = np.asarray(g[a_key][()], dtype=np.float32)
                     except OSError as exc:
                         raise ValueError(f"{p}:{key}: cannot read the data (truncated file? {exc})") from None
                     if o.ndim != 2 or a.ndim != 2 or len(o) != len(a) + 1 or len(a) < 1:

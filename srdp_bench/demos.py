@@ -24,6 +24,17 @@ finds the env. The ``.h5`` carries the same id and the task version as root attr
 refuses a demo file whose task it cannot establish). Episode seeds are ``seed, seed+1, ...``; by default only successful episodes are
 kept, until ``n`` are saved (at most ``max_attempts`` episodes). The same seed gives the same files.
 Both files appear only when the run finishes (written under a temporary name, then renamed).
+
+``--noise-mm SIGMA`` records noise-injected demonstrations (DART; Laskey et al., 2017): the expert's
+targets are perturbed per chunk exactly as the tolerance study perturbs them
+(:class:`~srdp_bench.tolerance.NoisyExpert`, scales from ``srdp_bench/data/tolerance.toml``), the
+env runs the perturbed action, and every trajectory gains ``expert_actions`` (T, 18): the expert's
+own command in the state it was in, i.e. the correction back toward its path. ``actions`` stays
+what the env ran (a replay reproduces the episode); training reads ``expert_actions`` where a
+trajectory has them (:class:`~srdp_bench.dataset.DemoDataset`). The JSON records ``noise_mm``. A
+policy trained on clean demonstrations never sees a state off the expert's path and so never
+learns to return to it; these demonstrations show it the way back from the errors its own chunks
+make.
 """
 
 from __future__ import annotations
@@ -100,6 +111,9 @@ class DemoConfig:
     """also save episodes in which some stage failed"""
     max_attempts: int = 0
     """stop after this many episodes (0: 2 n)"""
+    noise_mm: float = 0.0
+    """noise-injected demonstrations: perturb the expert's targets by this sigma (mm) per chunk and
+    record its own commands as ``expert_actions`` (0: clean demonstrations)"""
 
     def __post_init__(self):
         if self.task not in TASK_ENV_IDS:
@@ -108,6 +122,8 @@ class DemoConfig:
             raise ValueError(f"--n must be >= 1, got {self.n}")
         if self.max_attempts < 0:
             raise ValueError(f"--max-attempts must be >= 0, got {self.max_attempts}")
+        if not 0.0 <= self.noise_mm <= 20.0:
+            raise ValueError(f"--noise-mm must be in [0, 20] mm, got {self.noise_mm}")
 
 
 def _labels(info: dict) -> tuple[int, np.ndarray, np.ndarray]:
@@ -132,6 +148,7 @@ def record(cfg: DemoConfig) -> Path:
                         source_desc=f"srdp-bench scripted expert for {cfg.task}")
     stage_names = list(env.unwrapped.stage_names)
     attempts = cfg.max_attempts or 2 * cfg.n
+    noisy = _noisy_expert(env.unwrapped, cfg.noise_mm) if cfg.noise_mm > 0 else None
     saved: list[dict] = []
     bar = tqdm(total=cfg.n, desc=f"demos {cfg.task}", unit="demo")
     try:
@@ -140,12 +157,20 @@ def record(cfg: DemoConfig) -> Path:
                 break
             seed = cfg.seed + k
             obs, info = env.reset(seed=seed)
-            expert = make_expert(env.unwrapped, seed)
-            stage, act, proc = [], [], []
+            if noisy is None:
+                expert = make_expert(env.unwrapped, seed)
+            else:
+                noisy.reset(seed)
+            stage, act, proc, labels = [], [], [], []
             s, a, p = _labels(info)
             stage.append(s), act.append(a), proc.append(p)
             while True:
-                obs, _, term, trunc, info = env.step(expert.act(obs, info))
+                if noisy is None:
+                    action = expert.act(obs, info)
+                else:
+                    action, label = noisy.act_labelled(obs)
+                    labels.append(label[0].cpu().numpy().astype(np.float32))
+                obs, _, term, trunc, info = env.step(action)
                 s, a, p = _labels(info)
                 stage.append(s), act.append(a), proc.append(p)
                 if bool(term.any()) or bool(trunc.any()):
@@ -156,7 +181,8 @@ def record(cfg: DemoConfig) -> Path:
             if keep:
                 saved.append(dict(seed=seed, success=ok, stage=np.array(stage, dtype=np.int64),
                                   activity=np.stack(act), process=np.stack(proc),
-                                  stage_success={n: bool(info["stage_success"][0, i]) for i, n in enumerate(stage_names)}))
+                                  stage_success={n: bool(info["stage_success"][0, i]) for i, n in enumerate(stage_names)},
+                                  expert_actions=np.stack(labels) if labels else None))
                 bar.update(1)
             bar.set_postfix(tried=k + 1)
     finally:
@@ -168,7 +194,7 @@ def record(cfg: DemoConfig) -> Path:
               for row, lo, hi in zip(action_layout(), space.low, space.high)]
     _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version,
                 actions=dict(action_layout=layout, control_freq=int(env.unwrapped.cfg.control_freq),
-                             action_note=ACTION_NOTE))
+                             action_note=ACTION_NOTE, noise_mm=cfg.noise_mm))
     packed = cfg.out / f"{tmp_name}.packed.h5"
     _compressed_copy(tmp_h5, packed)
     tmp_h5.unlink()
@@ -178,6 +204,13 @@ def record(cfg: DemoConfig) -> Path:
     if len(saved) < cfg.n:
         print(f"warning: saved {len(saved)} of {cfg.n} demonstrations in {attempts} episodes", file=sys.stderr)
     return final_h5
+
+
+def _noisy_expert(env, sigma_mm: float):
+    """The tolerance study's noisy expert at ``sigma_mm``, noise scales from its data file."""
+    from srdp_bench.tolerance import DEFAULT_FILE, NoiseModel, NoisyExpert, StudyFile
+
+    return NoisyExpert(env, NoiseModel(sigma_mm, **StudyFile.load(DEFAULT_FILE).noise))
 
 
 def _compressed_copy(src: Path, dst: Path) -> None:
@@ -212,6 +245,11 @@ def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: 
             group.create_dataset("activity", data=row["activity"])
             ds = group.create_dataset("process", data=row["process"])
             ds.attrs["names"] = list(PROCESS_SIGNALS)
+            if row.get("expert_actions") is not None:
+                if row["expert_actions"].shape != group["actions"].shape:
+                    raise RuntimeError(f"expert_actions {row['expert_actions'].shape} != actions "
+                                       f"{group['actions'].shape} in traj_{ep['episode_id']}")
+                group.create_dataset("expert_actions", data=row["expert_actions"])
             ep.update(stage_success=row["stage_success"], workflow_success=row["success"])
     env_id = meta["env_info"]["env_id"]
     if ":" not in env_id:

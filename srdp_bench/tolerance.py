@@ -83,9 +83,16 @@ class NoisyExpert:
         self.force_offset = float(self.rng.normal(0.0, n.force_n_per_mm * n.sigma_mm))
 
     def act(self, obs) -> torch.Tensor:
+        return self.act_labelled(obs)[0]
+
+    def act_labelled(self, obs) -> tuple[torch.Tensor, torch.Tensor]:
+        """(executed, label), each (1, 18): the perturbed action the env runs, and the expert's own
+        command for the state it is in, before the perturbation (the label a noise-injected
+        demonstration records: the correction back toward the expert's path)."""
         pc = self.pc
         if self.noise.sigma_mm == 0:
-            return self.expert.act(obs)
+            a = self.expert.act(obs)
+            return a, a.clone()
         u = self.env
         # the expert judges its progress on the spindle arm's reference without the offset it was
         # given (a policy does not see its own chunk error): otherwise its millimetre checks stall
@@ -97,6 +104,7 @@ class NoisyExpert:
             live = (u.left.tcp.pose.p[0], ref[0, 1].clone())
         finally:
             ref[0, 1] += shift
+        label = a.clone()
         if self.step % self.noise.chunk_steps == 0:
             self._draw()
         self.step += 1
@@ -108,11 +116,12 @@ class NoisyExpert:
                 target = self.held[arm]
             else:
                 self.held[arm] = None
+            label[0, sl_p] = target
             a[0, sl_p] = target + torch.as_tensor(self.offsets[arm, :3], dtype=a.dtype)
             a[0, sl_r] = _compose(a[0, sl_r], torch.as_tensor(self.offsets[arm, 3:], dtype=a.dtype))
         if float(a[0, pc.I_FORCE]) >= pc.PROCESS_MODE_MIN_FORCE:
             a[0, pc.I_FORCE] = max(float(a[0, pc.I_FORCE]) + self.force_offset, pc.PROCESS_MODE_MIN_FORCE)
-        return a
+        return a, label
 
 
 def _compose(rotvec: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:

@@ -54,11 +54,25 @@ def test_demos_replay_with_env_states_to_the_same_success(demo_dirs):
     assert "1/1=100.00%" in proc.stdout + proc.stderr
 
 
+def test_noise_injected_demos_record_the_expert_commands_beside_the_executed_ones(tmp_path):
+    record(DemoConfig(task="coating", n=1, out=tmp_path, seed=22, noise_mm=2.0))
+    meta = json.loads((tmp_path / "coating_expert.json").read_text())
+    assert meta["noise_mm"] == 2.0
+    with h5py.File(tmp_path / "coating_expert.h5", "r") as f:
+        executed, label = f["traj_0/actions"][()], f["traj_0/expert_actions"][()]
+    assert executed.shape == label.shape
+    off = np.abs(executed[:, :6] - label[:, :6]).mean()
+    assert 0.5e-3 < off < 4e-3, "position targets differ by the injected millimetres"
+    assert np.array_equal(executed[:, 15:], label[:, 15:]), "tool modes are never perturbed"
+
+
 def test_bad_options_are_rejected_with_the_valid_names():
     with pytest.raises(ValueError, match="valid: coating"):
         DemoConfig(task="cavity")
     with pytest.raises(ValueError, match="--n must be >= 1"):
         DemoConfig(n=0)
+    with pytest.raises(ValueError, match="--noise-mm"):
+        DemoConfig(noise_mm=-1.0)
 
 
 def test_inner_cavity_demo_carries_labels_and_replays(tmp_path):

@@ -58,6 +58,20 @@ def test_offsets_are_held_for_a_chunk_then_redrawn(env):
     assert 0.2e-3 < abs(seen[0][:, :3]).mean() < 10e-3          # millimetres, as asked
 
 
+def test_the_label_is_the_expert_command_without_the_offset(env):
+    policy = tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0))
+    obs, _ = env.reset(seed=9504)
+    policy.reset(9504)
+    for _ in range(40):
+        executed, label = policy.act_labelled(obs)
+        for arm, sl in enumerate((pc.SL_P_LEFT, pc.SL_P_RIGHT)):
+            offset = torch.as_tensor(policy.offsets[arm, :3], dtype=executed.dtype)
+            assert torch.allclose(executed[0, sl] - label[0, sl], offset, atol=1e-6)
+        assert torch.equal(executed[0, pc.I_OMEGA:pc.I_FORCE], label[0, pc.I_OMEGA:pc.I_FORCE])
+        assert torch.equal(executed[0, pc.I_SPINDLE:], label[0, pc.I_SPINDLE:])
+        obs, *_ = env.step(executed)
+
+
 def test_the_same_seed_draws_the_same_noise(env):
     a = _run(tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0)), env, 9503, 12)
     b = _run(tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0)), env, 9503, 12)

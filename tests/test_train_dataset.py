@@ -85,3 +85,14 @@ def test_provenance_hash_and_format_errors(tiny, tmp_path):
         DemoDataset(bad)
     with pytest.raises(FileNotFoundError):
         DemoDataset(tmp_path / "missing.h5")
+
+
+def test_noise_injected_trajectories_train_on_the_expert_actions(tmp_path):
+    path = write_synthetic_demos(tmp_path / "d.h5", lengths=(5, 7))
+    with h5py.File(path, "a") as f:                    # traj_1 as a noise-injected one (demos --noise-mm)
+        executed0 = f["traj_0/actions"][()]
+        label = f["traj_1/actions"][()] - 0.25
+        f["traj_1"].create_dataset("expert_actions", data=label)
+    ds = DemoDataset(path, obs_horizon=1, pred_horizon=1)
+    assert torch.equal(ds.actions[:5], torch.from_numpy(executed0))      # a clean trajectory: its actions
+    assert torch.equal(ds.actions[5:], torch.from_numpy(label))          # a noisy one: the expert's own
