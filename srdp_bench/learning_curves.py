@@ -5,6 +5,12 @@ run has finished, else the resumable ``last.pt``) and plots, per run, the averag
 the average transition success and each stage's success against optimizer steps (up to three
 panels a row, each titled with the run's policy, task and folder name). It prints the
 same numbers as a Markdown table, for docs/training.md.
+
+Success is all-or-nothing per stage, so a policy that is learning to polish shows nothing until a
+stage passes every quality check. Where the run kept the harness rows of its evaluations
+(``eval/step-NNNNNNN.jsonl``), each process stage's mean *coverage* (the fraction of its band the
+disc worked, over the episodes that reached the stage) is plotted too, dotted, and tabulated: the
+graded signal of polishing progress.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
     summary = run_dir / "summary.json"
     if summary.is_file():
         s = json.loads(summary.read_text())
-        return f"{s['policy']}/{s['task']} ({run_dir.name})", list(s.get("evals") or [])
+        return f"{s['policy']}/{s['task']} ({run_dir.name})", with_coverage(run_dir, list(s.get("evals") or []))
     last = run_dir / "last.pt"
     if not last.is_file():
         raise FileNotFoundError(f"{run_dir}: no summary.json or last.pt (not a training run folder)")
@@ -30,7 +36,35 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
 
     p = torch.load(last, map_location="cpu", weights_only=False)
     cfg = p["meta"]["train_config"]
-    return f"{cfg['policy']}/{cfg['task']} ({run_dir.name})", list(p["train_state"]["eval_history"])
+    return f"{cfg['policy']}/{cfg['task']} ({run_dir.name})", with_coverage(run_dir, list(p["train_state"]["eval_history"]))
+
+
+PROCESS_KINDS = ("polish", "chamfer")   # the stage kinds whose rows carry a band coverage
+
+
+def coverage_at(run_dir: Path, step: int) -> dict[str, float]:
+    """{stage: mean coverage} of the process stages in the evaluation rows the run wrote at ``step``
+    (``eval/step-NNNNNNN.jsonl``), over the episodes that reached each stage; {} without that file."""
+    path = run_dir / "eval" / f"step-{step:07d}.jsonl"
+    if not path.is_file():
+        return {}
+    values: dict[str, list[float]] = {}
+    for line in path.read_text().splitlines():
+        row = json.loads(line) if line.strip() else {}
+        for name, st in (row.get("stages") or {}).items():
+            cov = (st.get("signals") or {}).get("coverage")
+            if st.get("kind") in PROCESS_KINDS and cov is not None and "not_reached" not in (st.get("flags") or []):
+                values.setdefault(name, []).append(float(cov))
+    return {name: sum(v) / len(v) for name, v in values.items()}
+
+
+def with_coverage(run_dir: Path, evals: list[dict]) -> list[dict]:
+    """The evaluation records with a ``coverage`` entry each (see :func:`coverage_at`)."""
+    return [dict(e, coverage=coverage_at(run_dir, int(e["step"]))) for e in evals]
+
+
+def _coverage_stages(evals: list[dict]) -> list[str]:
+    return list(dict.fromkeys(name for e in evals for name in e.get("coverage", {})))
 
 
 def table(label: str, evals: list[dict]) -> str:
@@ -38,12 +72,15 @@ def table(label: str, evals: list[dict]) -> str:
     if not evals:
         return f"{label}: no evaluations yet\n"
     stages = [k[len("success/"):] for k in evals[0]["scalars"] if k.startswith("success/") and k != "success/average"]
-    head = "| step | epoch | avg success | avg transition | " + " | ".join(stages) + " |"
+    covered = _coverage_stages(evals)
+    head = ("| step | epoch | avg success | avg transition | " + " | ".join(stages)
+            + "".join(f" | coverage {st}" for st in covered) + " |")
     lines = [f"**{label}** (seeds {evals[0]['seeds'][0]}-{evals[0]['seeds'][-1]})", "", head,
-             "|" + "---|" * (4 + len(stages))]
+             "|" + "---|" * (4 + len(stages) + len(covered))]
     for e in evals:
         sc = e["scalars"]
         cells = [f"{sc[f'success/{st}']:.2f}" for st in stages]
+        cells += [f"{e['coverage'][st]:.2f}" if st in e.get("coverage", {}) else "-" for st in covered]
         lines.append(f"| {e['step']} | {e['epoch']} | {sc['success/average']:.2f} | {sc['transition/average']:.2f} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -67,9 +104,12 @@ def plot(runs: list[tuple[str, list[dict]]], out: Path) -> None:
         for key in (evals[0]["scalars"] if evals else {}):
             if key.startswith("success/") and key != "success/average":
                 ax.plot(steps, [e["scalars"][key] for e in evals], ".-", alpha=0.6, label=key[len("success/"):])
+        for name in _coverage_stages(evals):
+            pts = [(e["step"], e["coverage"][name]) for e in evals if name in e.get("coverage", {})]
+            ax.plot([x for x, _ in pts], [y for _, y in pts], ":^", alpha=0.8, label=f"coverage {name}")
         ax.set_title(label)
         ax.set_xlabel("optimizer steps")
-        ax.set_ylabel("success on the evaluation seeds")
+        ax.set_ylabel("success (coverage dotted) on the eval seeds")
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper left")

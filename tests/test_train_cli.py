@@ -148,3 +148,21 @@ def test_learning_curves_read_a_runs_evaluations_and_name_a_folder_that_is_not_o
     assert "**dp/coating (run)**" in text          # runs of one policy and task tell apart by folder
     assert learning_curves.main([str(tmp_path)]) == 2
     assert "not a training run folder" in capsys.readouterr().err
+
+
+def test_learning_curves_add_the_mean_coverage_of_each_process_stage_from_the_kept_rows(tmp_path, capsys):
+    from srdp_bench import learning_curves
+
+    run = tmp_path / "run"
+    (run / "eval").mkdir(parents=True)
+    evals = [{"step": 100, "epoch": 1, "seeds": [9001, 9002],
+              "scalars": {"success/sq": 0.0, "success/average": 0.0, "transition/average": 0.0}}]
+    (run / "summary.json").write_text(json.dumps({"policy": "dp", "task": "coating", "evals": evals}))
+    press = {"kind": "stabilise", "signals": {"coverage": 0.0}, "flags": []}              # not a process stage
+    rows = [{"stages": {"press": press, "sq": {"kind": "polish", "signals": {"coverage": 0.2}, "flags": ["under_covered"]}}},
+            {"stages": {"press": press, "sq": {"kind": "polish", "signals": {"coverage": 0.6}, "flags": []}}},
+            {"stages": {"sq": {"kind": "polish", "signals": {"coverage": 0.0}, "flags": ["not_reached"]}}}]   # left out
+    (run / "eval" / "step-0000100.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert learning_curves.main([str(run), "--out", str(tmp_path / "c.png")]) == 0
+    text = capsys.readouterr().out
+    assert "| 100 | 1 | 0.00 | 0.00 | 0.00 | 0.40 |" in text and "coverage press" not in text
