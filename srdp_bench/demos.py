@@ -29,7 +29,8 @@ Both files appear only when the run finishes (written under a temporary name, th
 targets are perturbed per chunk exactly as the tolerance study perturbs them
 (:class:`~srdp_bench.tolerance.NoisyExpert`, scales from ``srdp_bench/data/tolerance.toml``), the
 env runs the perturbed action, and every trajectory gains ``expert_actions`` (T, 18): the expert's
-own command in the state it was in, i.e. the correction back toward its path. ``actions`` stays
+own command, its target on its path before the offset, which from the perturbed state points back
+to that path. ``actions`` stays
 what the env ran (a replay reproduces the episode); training reads ``expert_actions`` where a
 trajectory has them (:class:`~srdp_bench.dataset.DemoDataset`). The JSON records ``noise_mm``. A
 policy trained on clean demonstrations never sees a state off the expert's path and so never
