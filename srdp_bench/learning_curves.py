@@ -49,8 +49,11 @@ def coverage_at(run_dir: Path, step: int) -> dict[str, float]:
     if not path.is_file():
         return {}
     values: dict[str, list[float]] = {}
-    for line in path.read_text().splitlines():
-        row = json.loads(line) if line.strip() else {}
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            row = json.loads(line) if line.strip() else {}
+        except ValueError:
+            raise ValueError(f"{path}: line {i} is not a JSON row") from None
         for name, st in (row.get("stages") or {}).items():
             cov = (st.get("signals") or {}).get("coverage")
             if st.get("kind") in PROCESS_KINDS and cov is not None and "not_reached" not in (st.get("flags") or []):
@@ -137,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = tyro.cli(CurvesConfig, args=argv, prog="python -m srdp_bench.learning_curves")
     try:
         runs = [eval_history(Path(r)) for r in cfg.runs]
-    except (FileNotFoundError, KeyError) as exc:
+    except (FileNotFoundError, KeyError, ValueError) as exc:
         print(f"srdp_bench.learning_curves: {exc}", file=sys.stderr)
         return 2
     for label, evals in runs:

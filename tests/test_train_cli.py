@@ -166,3 +166,6 @@ def test_learning_curves_add_the_mean_coverage_of_each_process_stage_from_the_ke
     assert learning_curves.main([str(run), "--out", str(tmp_path / "c.png")]) == 0
     text = capsys.readouterr().out
     assert "| 100 | 1 | 0.00 | 0.00 | 0.00 | 0.40 |" in text and "coverage press" not in text
+    (run / "eval" / "step-0000100.jsonl").write_text('{"stages": \n')       # a damaged rows file is named
+    assert learning_curves.main([str(run)]) == 2
+    assert "step-0000100.jsonl: line 1 is not a JSON row" in capsys.readouterr().err
