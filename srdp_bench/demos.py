@@ -30,9 +30,9 @@ targets are perturbed per chunk exactly as the tolerance study perturbs them
 (:class:`~srdp_bench.tolerance.NoisyExpert`, scales from ``srdp_bench/data/tolerance.toml``), the
 env runs the perturbed action, and every trajectory gains ``expert_actions`` (T, 18): the expert's
 own command, its target on its path before the offset, which from the perturbed state points back
-to that path. ``actions`` stays
-what the env ran (a replay reproduces the episode); training reads ``expert_actions`` where a
-trajectory has them (:class:`~srdp_bench.dataset.DemoDataset`). The JSON records ``noise_mm``. A
+to that path. ``actions`` stays what the env ran (a replay reproduces the episode); training reads
+``expert_actions`` where a trajectory has them (:class:`~srdp_bench.dataset.DemoDataset`). The
+JSON records ``noise_mm``. A
 policy trained on clean demonstrations never sees a state off the expert's path and so never
 learns to return to it; these demonstrations show it the way back from the errors its own chunks
 make.

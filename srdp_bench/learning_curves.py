@@ -39,15 +39,14 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
     return f"{cfg['policy']}/{cfg['task']} ({run_dir.name})", with_coverage(run_dir, list(p["train_state"]["eval_history"]))
 
 
-PROCESS_KINDS = ("polish", "chamfer")   # the stage kinds whose rows carry a band coverage
-
-
 def coverage_at(run_dir: Path, step: int) -> dict[str, float]:
     """{stage: mean coverage} of the process stages in the evaluation rows the run wrote at ``step``
     (``eval/step-NNNNNNN.jsonl``), over the episodes that reached each stage; {} without that file."""
     path = run_dir / "eval" / f"step-{step:07d}.jsonl"
     if not path.is_file():
         return {}
+    from srdp_bench.evaluation.runner import PROCESS_KINDS   # the stage kinds whose rows carry a coverage
+
     values: dict[str, list[float]] = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         try:

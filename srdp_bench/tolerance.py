@@ -87,8 +87,8 @@ class NoisyExpert:
 
     def act_labelled(self, obs) -> tuple[torch.Tensor, torch.Tensor]:
         """(executed, label), each (1, 18): the perturbed action the env runs, and the expert's own
-        command for the state it is in, before the perturbation (the label a noise-injected
-        demonstration records: the correction back toward the expert's path)."""
+        command, its target on its path before the offset (the label a noise-injected demonstration
+        records: from the perturbed state it points back to that path)."""
         pc = self.pc
         if self.noise.sigma_mm == 0:
             a = self.expert.act(obs)
