@@ -104,6 +104,9 @@ class TrainConfig:
     the horizontal frame of the workpiece pose the task publishes, rotations and the observation's
     TCP and object positions too; workpiece-tcp-z: as workpiece, but each target's height relative to
     its arm's TCP; world: absolute"""
+    compand_mm: float = 0.0
+    """encode each arm-relative position offset d (tcp: the whole target; workpiece-tcp-z: its height) as
+    s*asinh(d/s) with s this many mm: the offset itself near the tool, logarithmic far away (0: linear)"""
     norm_quantile: float = 0.005
     """normaliser bounds at this quantile and 1 - it (outliers excluded); 0: min and max"""
     obs_clamp: float = 1.5
@@ -160,6 +163,11 @@ class TrainConfig:
         if self.position_targets not in POSITION_TARGETS:
             raise ValueError(f"--position-targets must be one of {', '.join(POSITION_TARGETS)}, "
                              f"got {self.position_targets!r}")
+        if not (self.compand_mm >= 0 and math.isfinite(self.compand_mm)):
+            raise ValueError(f"--compand-mm must be a length >= 0 in mm, got {self.compand_mm}")
+        if self.compand_mm > 0 and self.position_targets not in ("tcp", "workpiece-tcp-z"):
+            raise ValueError(f"--compand-mm compands targets relative to the TCP: it needs --position-targets tcp "
+                             f"or workpiece-tcp-z, got {self.position_targets!r}")
         if not 0 <= self.norm_quantile < 0.5 or not self.obs_clamp > 0:
             raise ValueError("need 0 <= --norm-quantile < 0.5 and --obs-clamp > 0")
         if self.device != "cpu" and not self.device.startswith("cuda"):
@@ -245,7 +253,10 @@ class MethodTrainer:
         binary = cfg.binary_dims
         if binary is None:
             binary = tuple(i for i in TOOL_MODE_DIMS if torch.unique(ds.actions[:, i]).numel() >= 2)
-        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative, frame, framed, height_relative)
+        compand = {}
+        if cfg.compand_mm > 0:
+            compand = {start: cfg.compand_mm / 1000.0 for start in (relative or height_relative)}
+        return ActionCodec.fit(ds.actions, cfg.rotvec_starts, binary, relative, frame, framed, height_relative, compand)
 
     def fit_normalizers(self, cfg: TrainConfig, ds: DemoDataset, codec: ActionCodec) -> dict[str, MinMaxNormalizer]:
         """Observation and (encoded) action bounds at ``norm_quantile``; binary commands keep their two
@@ -378,9 +389,18 @@ def _versions() -> dict[str, str | None]:
     return out
 
 
-def _config_diff(a: dict, b: dict, skip=RESUME_FREE_FIELDS) -> list[str]:
+def _config_diff(a: dict, b: dict, skip=RESUME_FREE_FIELDS, added: dict | None = None) -> list[str]:
+    """What differs between saved config ``a`` and ``b``; ``added``: fields newer than a run, whose
+    absence from ``a`` means their default (name -> default)."""
+    a = {**(added or {}), **a}
     keys = sorted((set(a) | set(b)) - set(skip))
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
+
+
+def _scalar_defaults(cfg) -> dict:
+    """name -> default of ``cfg``'s scalar dataclass fields (what a run saved before a field existed had)."""
+    return {f.name: f.default for f in dataclasses.fields(cfg)
+            if isinstance(f.default, (int, float, str, bool)) or f.default is None}
 
 
 # ---------------------------------------------------------------------- the run
@@ -475,7 +495,7 @@ class Run:
 
     def restore(self, path: Path) -> None:
         payload = load_checkpoint(path, policy=self.cfg.policy, kind="train")
-        diff = _config_diff(payload["meta"]["train_config"], self.cfg.to_dict())
+        diff = _config_diff(payload["meta"]["train_config"], self.cfg.to_dict(), added=_scalar_defaults(self.cfg))
         if diff:
             raise ValueError(f"cannot resume {path}: the config differs ({'; '.join(diff)})")
         if payload["meta"]["data"]["sha256"] != self.ds.data_record()["sha256"]:

@@ -267,3 +267,65 @@ def test_heights_relative_to_the_tcp_round_trip_and_follow_the_tool_not_the_worl
     assert again.height_relative == {0: LEFT, 3: RIGHT} and torch.allclose(again.decode(enc, obs), back)
     with pytest.raises(ValueError, match="not a framed triplet"):
         ActionCodec(18, (6, 9), frame=frame, framed=(0,), height_relative={3: RIGHT})
+
+
+def test_companded_offsets_round_trip_and_keep_millimetres_near_the_tool():
+    """``--compand-mm``: an arm-relative offset d is s*asinh(d/s): the offset itself near the tool, so
+    the few-mm offsets of a polishing path keep their resolution, while a 0.3 m approach move is
+    compressed; decoding inverts it exactly, and the scale is saved with the codec."""
+    g = torch.Generator().manual_seed(11)
+    s = 0.005
+    codec = ActionCodec(18, (6, 9), {15: (0.0, 1.0), 16: (-1.0, 1.0), 17: (0.0, 1.0)}, {0: LEFT, 3: RIGHT},
+                        compand={0: s, 3: s})
+    a, obs = _chunk(g)
+    enc = codec.encode(a, obs)
+    back = codec.decode(enc, obs)
+    assert torch.allclose(back[..., :6], a[..., :6], atol=1e-6) and torch.equal(back[..., 12:], a[..., 12:])
+    d = a[..., 3:6] - obs[:, None, RIGHT:RIGHT + 3]
+    assert torch.allclose(enc[..., 3:6], s * torch.asinh(d / s), atol=1e-7)
+    near, far = torch.zeros(1, 18), torch.zeros(1, 18)
+    near[0, 3], far[0, 3] = 0.001, 0.3                   # 1 mm and 0.3 m from the right TCP (obs zero)
+    ref = torch.zeros(1, OBS_DIM)
+    assert abs(float(codec.encode(near, ref)[0, 3]) - 0.001) < 2e-5      # ~ the offset itself
+    assert float(codec.encode(far, ref)[0, 3]) < 0.03                       # 0.3 m -> under 3 cm of code
+    again = ActionCodec.from_state_dict(codec.state_dict())
+    assert again.compand == {0: s, 3: s} and torch.allclose(again.decode(enc, obs), back)
+    assert ActionCodec.from_state_dict({k: v for k, v in _codec().state_dict().items() if k != "compand"}).compand == {}
+    with pytest.raises(ValueError, match="neither relative nor height-relative"):
+        ActionCodec(18, (6, 9), relative={0: LEFT}, compand={3: s})
+    with pytest.raises(ValueError, match="positive length"):
+        ActionCodec(18, (6, 9), relative={0: LEFT}, compand={0: 0.0})
+
+
+def test_a_companded_height_leaves_the_horizontal_workpiece_targets_linear():
+    from srdp_bench.diffusion.codec import PlanarFrame
+
+    g = torch.Generator().manual_seed(12)
+    frame = PlanarFrame(POSE, (LEFT, RIGHT, VAC))
+    hyb = dict(frame=frame, framed=(0, 3), height_relative={0: LEFT, 3: RIGHT})
+    codec = ActionCodec(18, (6, 9), {15: (0.0, 1.0)}, **hyb, compand={0: 0.005, 3: 0.005})
+    linear = ActionCodec(18, (6, 9), {15: (0.0, 1.0)}, **hyb)
+    a, obs = _framed_chunk(g, 0.05, [0.01, 0.02, 0.2])
+    enc, lin = codec.encode(a, obs), linear.encode(a, obs)
+    assert torch.allclose(enc[..., [0, 1, 3, 4]], lin[..., [0, 1, 3, 4]], atol=1e-7)
+    assert torch.allclose(enc[..., [2, 5]], 0.005 * torch.asinh(lin[..., [2, 5]] / 0.005), atol=1e-7)
+    assert torch.allclose(codec.decode(enc, obs)[..., :6], a[..., :6], atol=1e-6)
+
+
+def test_the_trainer_compands_the_relative_targets_only_where_they_are_relative():
+    from types import SimpleNamespace
+
+    from srdp_bench.training import TrainConfig, get_trainer, task_state_facts
+
+    layout, _ = task_state_facts("coating")
+    demos = SimpleNamespace(actions=torch.zeros(4, 18), obs_dim=max(stop for _, stop in layout.values()))
+    demos.actions[:2, 15] = 1.0
+    for targets in ("tcp", "workpiece-tcp-z"):
+        codec = get_trainer("dp").codec(TrainConfig(position_targets=targets, compand_mm=5.0, binary_dims=(15,)), demos)
+        assert codec.compand == {0: 0.005, 3: 0.005}
+    assert get_trainer("dp").codec(TrainConfig(binary_dims=(15,)), demos).compand == {}
+    for bad, match in ((dict(position_targets="world", compand_mm=5.0), "needs --position-targets"),
+                       (dict(position_targets="workpiece", compand_mm=5.0), "needs --position-targets"),
+                       (dict(compand_mm=-1.0), "--compand-mm")):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(**bad)

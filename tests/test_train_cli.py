@@ -78,6 +78,22 @@ def test_resume_reproduces_the_uninterrupted_run(demos, tmp_path):
     assert main(args(demos, a, "--steps", "10")) == 2
 
 
+def test_a_run_saved_before_an_option_existed_resumes_with_its_default(demos, tmp_path):
+    """A field added to the config later (here ``compand_mm``) is absent from an older run's saved config;
+    that run used the default, so --resume goes on, and a non-default value is still refused."""
+    from srdp_bench.training import _config_diff
+
+    run = tmp_path / "old"
+    assert main(args(demos, run, "--steps", "6", "--stop-after", "3")) == 0
+    payload = torch.load(run / "last.pt", weights_only=True)
+    del payload["meta"]["train_config"]["compand_mm"]
+    torch.save(payload, run / "last.pt")
+    assert _config_diff({"lr": 1e-3}, {"lr": 1e-3, "compand_mm": 5.0}, added={"compand_mm": 0.0}) == [
+        "compand_mm: 0.0 -> 5.0"]
+    assert main(args(demos, run, "--steps", "6", "--resume")) == 0
+    assert _weights(run / "last.pt")[2] == 6
+
+
 @pytest.mark.parametrize("bad", [["--steps", "0"], ["--task", "nosuch"], ["--policy", "nosuch"],
                                  ["--model.pred-horizon", "9"], ["--ship-dtype", "int8"]])
 def test_invalid_config_exits_2(demos, tmp_path, bad, capsys):

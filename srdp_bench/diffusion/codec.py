@@ -46,10 +46,19 @@ start -> state index of the TCP position whose z is subtracted): horizontal targ
 workpiece frame, where they do not drift, and the height becomes "this many mm below the tool", the
 quantity that sets the contact force through the compliant mount and the arm's stiffness. In the
 workpiece frame alone the height is a world z spread over the approach's 0.1 m range.
+
+Arm-relative offsets can be *companded* (``compand``: triplet start -> scale ``s`` in m): each
+offset ``d`` of a relative triplet (the height alone of a height-relative one) is encoded as
+``s * asinh(d / s)`` and decoded by ``s * sinh(y / s)``, an exact inverse. Near the tool (``|d| << s``)
+the code is the offset itself; far away it grows like a logarithm. A linear code spends its
+normalised range on the approach moves (a TCP-relative target spans about 0.6 m across a coating
+episode), so a millimetre of the polishing path, where the offsets are a few mm, is 0.3% of it; with
+``s = 5 mm`` the same millimetre is about 2%.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -187,7 +196,7 @@ class ActionCodec:
     def __init__(self, raw_dim: int, rotvec_starts: Sequence[int] = (),
                  binary: dict[int, tuple[float, float]] | None = None, relative: dict[int, int] | None = None,
                  frame: PlanarFrame | None = None, framed: Sequence[int] = (),
-                 height_relative: dict[int, int] | None = None):
+                 height_relative: dict[int, int] | None = None, compand: dict[int, float] | None = None):
         starts = sorted(int(s) for s in rotvec_starts)
         if any(s < 0 or s + 3 > raw_dim for s in starts) or any(b - a < 3 for a, b in zip(starts, starts[1:])):
             raise ValueError(f"rotvec triplets at {starts} do not fit a {raw_dim}-d action without overlap")
@@ -207,6 +216,12 @@ class ActionCodec:
         for a, o in self.height_relative.items():
             if a not in self.framed or o < 0:
                 raise ValueError(f"height-relative triplet at {a} (observation index {o}) is not a framed triplet")
+        self.compand = {int(a): float(sc) for a, sc in (compand or {}).items()}
+        for a, sc in self.compand.items():
+            if a not in self.relative and a not in self.height_relative:
+                raise ValueError(f"companded triplet at {a} is neither relative nor height-relative")
+            if not (sc > 0 and math.isfinite(sc)):
+                raise ValueError(f"compand scale of triplet {a} must be a positive length in m, got {sc}")
         self.raw_dim, self.rotvec_starts = int(raw_dim), tuple(starts)
         self.encoded_dim = self.raw_dim + 3 * len(starts)
         self.binary: dict[int, tuple[float, float]] = {}
@@ -221,7 +236,8 @@ class ActionCodec:
     @classmethod
     def fit(cls, actions: torch.Tensor, rotvec_starts: Sequence[int] = (), binary_dims: Sequence[int] = (),
             relative: dict[int, int] | None = None, frame: PlanarFrame | None = None,
-            framed: Sequence[int] = (), height_relative: dict[int, int] | None = None) -> "ActionCodec":
+            framed: Sequence[int] = (), height_relative: dict[int, int] | None = None,
+            compand: dict[int, float] | None = None) -> "ActionCodec":
         """Codec for demo ``actions`` (N, A): each binary dimension's ``(off, on)`` is its (min, max) there.
 
         A binary dimension must take at least two values; values between them (the expert's gripper
@@ -234,7 +250,7 @@ class ActionCodec:
                 raise ValueError(f"action dimension {i} is constant in the demos ({vals.tolist()}); "
                                  f"it cannot be a binary dimension")
             binary[int(i)] = (float(vals[0]), float(vals[-1]))
-        return cls(actions.shape[-1], rotvec_starts, binary, relative, frame, framed, height_relative)
+        return cls(actions.shape[-1], rotvec_starts, binary, relative, frame, framed, height_relative, compand)
 
     def encoded_index(self, i: int) -> int:
         """Index in the encoded action of env-action dimension ``i`` (not inside a rotation triplet)."""
@@ -268,6 +284,18 @@ class ActionCodec:
                 out[..., start:start + 3] = p
         return out
 
+    def _compand(self, a: torch.Tensor, inverse: bool) -> torch.Tensor:
+        """``a`` (..., A) (arm-relative offsets) with each companded offset taken to ``s asinh(d / s)``
+        (``inverse``: back by ``s sinh(y / s)``); the rest unchanged."""
+        if not self.compand:
+            return a
+        out = a.clone()
+        for start, sc in self.compand.items():
+            sl = slice(start + 2, start + 3) if start in self.height_relative else slice(start, start + 3)
+            x = a[..., sl].double() / sc       # float64: exact to float32 rounding far from the tool
+            out[..., sl] = (sc * (torch.sinh(x) if inverse else torch.asinh(x))).to(a.dtype)
+        return out
+
     def _frame_rotation(self, ref_obs: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | None:
         """(..., 1 or T, 3, 3) the frame's rotation broadcastable against ``like`` (..., T, A), or None."""
         if self.frame is None:
@@ -287,7 +315,7 @@ class ActionCodec:
         observation, needed when positions are relative."""
         if a.shape[-1] != self.raw_dim:
             raise ValueError(f"expected {self.raw_dim}-d actions, got {a.shape[-1]}")
-        a = self._shift(a, ref_obs, -1.0)
+        a = self._compand(self._shift(a, ref_obs, -1.0), inverse=False)
         if not self.rotvec_starts:
             return a
         Rf = self._frame_rotation(ref_obs, a)
@@ -303,7 +331,8 @@ class ActionCodec:
 
     def decode(self, e: torch.Tensor, ref_obs: torch.Tensor | None = None) -> torch.Tensor:
         """Encoded (..., encoded_dim) -> env actions (..., A); ``ref_obs`` as for :meth:`encode`."""
-        return self._shift(self._decode(e, self._frame_rotation(ref_obs, e)), ref_obs, +1.0)
+        a = self._compand(self._decode(e, self._frame_rotation(ref_obs, e)), inverse=True)
+        return self._shift(a, ref_obs, +1.0)
 
     def _decode(self, e: torch.Tensor, Rf: torch.Tensor | None = None) -> torch.Tensor:
         if e.shape[-1] != self.encoded_dim:
@@ -333,7 +362,8 @@ class ActionCodec:
                 "binary": {str(i): [off, on] for i, (off, on) in sorted(self.binary.items())},
                 "relative": {str(a): o for a, o in sorted(self.relative.items())},
                 "frame": None if self.frame is None else self.frame.state_dict(), "framed": list(self.framed),
-                "height_relative": {str(a): o for a, o in sorted(self.height_relative.items())}}
+                "height_relative": {str(a): o for a, o in sorted(self.height_relative.items())},
+                "compand": {str(a): sc for a, sc in sorted(self.compand.items())}}
 
     @classmethod
     def from_state_dict(cls, d: dict) -> "ActionCodec":
@@ -346,4 +376,5 @@ class ActionCodec:
         relative = {int(a): int(o) for a, o in (d.get("relative") or {}).items()}
         return cls(int(d["raw_dim"]), d.get("rotvec_starts", ()), binary, relative,
                    PlanarFrame.from_state_dict(d.get("frame")), d.get("framed", ()),
-                   {int(a): int(o) for a, o in (d.get("height_relative") or {}).items()})
+                   {int(a): int(o) for a, o in (d.get("height_relative") or {}).items()},
+                   {int(a): float(sc) for a, sc in (d.get("compand") or {}).items()})
