@@ -96,6 +96,10 @@ def action_layout() -> list[dict]:
     return [rows[i] for i in range(ACTION_DIM)]
 
 
+#: ``--noise-arms`` -> the arms NoisyExpert perturbs (0: gripper / support arm, 1: spindle arm)
+NOISE_ARMS = {"both": (0, 1), "spindle": (1,), "gripper": (0,)}
+
+
 @dataclass
 class DemoConfig:
     """Options of ``python -m srdp_bench.demos``."""
@@ -115,6 +119,8 @@ class DemoConfig:
     noise_mm: float = 0.0
     """noise-injected demonstrations: perturb the expert's targets by this sigma (mm) per chunk and
     record its own commands as ``expert_actions`` (0: clean demonstrations)"""
+    noise_arms: str = "both"
+    """which arms --noise-mm perturbs: both, spindle (the polishing arm, with the force noise) or gripper"""
 
     def __post_init__(self):
         if self.task not in TASK_ENV_IDS:
@@ -125,6 +131,10 @@ class DemoConfig:
             raise ValueError(f"--max-attempts must be >= 0, got {self.max_attempts}")
         if not 0.0 <= self.noise_mm <= 20.0:
             raise ValueError(f"--noise-mm must be in [0, 20] mm, got {self.noise_mm}")
+        if self.noise_arms not in NOISE_ARMS:
+            raise ValueError(f"--noise-arms must be one of {', '.join(NOISE_ARMS)}, got {self.noise_arms!r}")
+        if self.noise_arms != "both" and self.noise_mm == 0:
+            raise ValueError("--noise-arms needs --noise-mm > 0")
 
 
 def _labels(info: dict) -> tuple[int, np.ndarray, np.ndarray]:
@@ -149,7 +159,7 @@ def record(cfg: DemoConfig) -> Path:
                         source_desc=f"srdp-bench scripted expert for {cfg.task}")
     stage_names = list(env.unwrapped.stage_names)
     attempts = cfg.max_attempts or 2 * cfg.n
-    noisy = _noisy_expert(env.unwrapped, cfg.noise_mm) if cfg.noise_mm > 0 else None
+    noisy = _noisy_expert(env.unwrapped, cfg.noise_mm, NOISE_ARMS[cfg.noise_arms]) if cfg.noise_mm > 0 else None
     saved: list[dict] = []
     bar = tqdm(total=cfg.n, desc=f"demos {cfg.task}", unit="demo")
     try:
@@ -195,7 +205,8 @@ def record(cfg: DemoConfig) -> Path:
               for row, lo, hi in zip(action_layout(), space.low, space.high)]
     _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version,
                 actions=dict(action_layout=layout, control_freq=int(env.unwrapped.cfg.control_freq),
-                             action_note=ACTION_NOTE, noise_mm=cfg.noise_mm))
+                             action_note=ACTION_NOTE, noise_mm=cfg.noise_mm,
+                             noise_arms=cfg.noise_arms if cfg.noise_mm > 0 else None))
     packed = cfg.out / f"{tmp_name}.packed.h5"
     _compressed_copy(tmp_h5, packed)
     tmp_h5.unlink()
@@ -207,11 +218,11 @@ def record(cfg: DemoConfig) -> Path:
     return final_h5
 
 
-def _noisy_expert(env, sigma_mm: float):
-    """The tolerance study's noisy expert at ``sigma_mm``, noise scales from its data file."""
+def _noisy_expert(env, sigma_mm: float, arms: tuple[int, ...] = (0, 1)):
+    """The tolerance study's noisy expert at ``sigma_mm`` on ``arms``, noise scales from its data file."""
     from srdp_bench.tolerance import DEFAULT_FILE, NoiseModel, NoisyExpert, StudyFile
 
-    return NoisyExpert(env, NoiseModel(sigma_mm, **StudyFile.load(DEFAULT_FILE).noise))
+    return NoisyExpert(env, NoiseModel(sigma_mm, **StudyFile.load(DEFAULT_FILE).noise, arms=arms))
 
 
 def _compressed_copy(src: Path, dst: Path) -> None:

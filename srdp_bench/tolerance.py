@@ -38,10 +38,16 @@ class NoiseModel:
     chunk_steps: int = 8
     rot_deg_per_mm: float = 0.25
     force_n_per_mm: float = 0.3
+    arms: tuple[int, ...] = (0, 1)
+    """the arms whose targets get offsets: 0 the gripper (support) arm, 1 the spindle arm (whose
+    noise also carries the force noise)"""
 
     def __post_init__(self):
         if self.sigma_mm < 0 or self.chunk_steps < 1:
             raise ValueError(f"sigma_mm must be >= 0 and chunk_steps >= 1, got {self.sigma_mm}, {self.chunk_steps}")
+        object.__setattr__(self, "arms", tuple(sorted({int(a) for a in self.arms})))   # frozen dataclass
+        if not self.arms or any(a not in (0, 1) for a in self.arms):
+            raise ValueError(f"arms must name 0 (gripper) and/or 1 (spindle), got {self.arms}")
 
 
 class NoisyExpert:
@@ -81,6 +87,10 @@ class NoisyExpert:
         rot = self.rng.normal(0.0, np.radians(n.rot_deg_per_mm * n.sigma_mm), size=(2, 3))
         self.offsets = np.concatenate([pos, rot], axis=1)
         self.force_offset = float(self.rng.normal(0.0, n.force_n_per_mm * n.sigma_mm))
+        for arm in {0, 1} - set(n.arms):      # drawn all the same: the other arm's noise is unchanged
+            self.offsets[arm] = 0.0
+            if arm == 1:
+                self.force_offset = 0.0
 
     def act(self, obs) -> torch.Tensor:
         return self.act_labelled(obs)[0]
@@ -109,6 +119,8 @@ class NoisyExpert:
             self._draw()
         self.step += 1
         for arm, (sl_p, sl_r) in enumerate(((pc.SL_P_LEFT, pc.SL_R_LEFT), (pc.SL_P_RIGHT, pc.SL_R_RIGHT))):
+            if arm not in self.noise.arms:    # runs the expert's own targets
+                continue
             target = a[0, sl_p]
             if torch.equal(target, live[arm].to(target)):
                 if self.held[arm] is None:

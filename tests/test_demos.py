@@ -66,6 +66,16 @@ def test_noise_injected_demos_record_the_expert_commands_beside_the_executed_one
     assert np.array_equal(executed[:, 15:], label[:, 15:]), "tool modes are never perturbed"
 
 
+def test_spindle_arm_noise_leaves_the_support_arm_on_the_expert_commands(tmp_path):
+    record(DemoConfig(task="coating", n=1, out=tmp_path, seed=23, noise_mm=4.0, noise_arms="spindle", keep_failed=True))
+    meta = json.loads((tmp_path / "coating_expert.json").read_text())
+    assert meta["noise_mm"] == 4.0 and meta["noise_arms"] == "spindle"
+    with h5py.File(tmp_path / "coating_expert.h5", "r") as f:
+        executed, label = f["traj_0/actions"][()], f["traj_0/expert_actions"][()]
+    assert np.array_equal(executed[:, 0:3], label[:, 0:3]) and np.array_equal(executed[:, 6:9], label[:, 6:9])
+    assert np.abs(executed[:, 3:6] - label[:, 3:6]).mean() > 1e-3, "the spindle arm's targets carry the noise"
+
+
 def test_bad_options_are_rejected_with_the_valid_names():
     with pytest.raises(ValueError, match="valid: coating"):
         DemoConfig(task="cavity")
@@ -73,6 +83,10 @@ def test_bad_options_are_rejected_with_the_valid_names():
         DemoConfig(n=0)
     with pytest.raises(ValueError, match="--noise-mm"):
         DemoConfig(noise_mm=-1.0)
+    with pytest.raises(ValueError, match="--noise-arms must be one of both, spindle, gripper"):
+        DemoConfig(noise_mm=2.0, noise_arms="left")
+    with pytest.raises(ValueError, match="--noise-arms needs --noise-mm"):
+        DemoConfig(noise_arms="spindle")
 
 
 def test_inner_cavity_demo_carries_labels_and_replays(tmp_path):

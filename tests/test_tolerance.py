@@ -72,6 +72,31 @@ def test_the_label_is_the_expert_command_without_the_offset(env):
         obs, *_ = env.step(executed)
 
 
+def test_noise_on_the_spindle_arm_alone_leaves_the_gripper_arm_and_keeps_the_spindle_draws(env):
+    """``arms=(1,)`` (``srdp-demos --noise-arms spindle``): the gripper arm runs the expert's own
+    target, the spindle arm gets exactly the offsets (and force noise) it gets with both arms noisy."""
+    both = tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0))
+    spindle = tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0, arms=(1,)))
+    for p in (both, spindle):
+        p.reset(9505)
+        p._draw()
+    assert (spindle.offsets[0] == 0).all() and (spindle.offsets[1] == both.offsets[1]).all()
+    assert spindle.force_offset == both.force_offset != 0
+    gripper = tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0, arms=(0,)))
+    gripper.reset(9505)
+    gripper._draw()
+    assert (gripper.offsets[1] == 0).all() and gripper.force_offset == 0 and (gripper.offsets[0] == both.offsets[0]).all()
+    obs, _ = env.reset(seed=9505)
+    spindle.reset(9505)
+    for _ in range(16):
+        executed, label = spindle.act_labelled(obs)
+        assert torch.equal(executed[0, pc.SL_P_LEFT], label[0, pc.SL_P_LEFT])
+        assert torch.equal(executed[0, pc.SL_R_LEFT], label[0, pc.SL_R_LEFT])
+        obs, *_ = env.step(executed)
+    with pytest.raises(ValueError, match="arms"):
+        tolerance.NoiseModel(3.0, arms=(2,))
+
+
 def test_the_same_seed_draws_the_same_noise(env):
     a = _run(tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0)), env, 9503, 12)
     b = _run(tolerance.NoisyExpert(env, tolerance.NoiseModel(3.0)), env, 9503, 12)
