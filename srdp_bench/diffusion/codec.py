@@ -52,8 +52,8 @@ offset ``d`` of a relative triplet (the height alone of a height-relative one) i
 ``s * asinh(d / s)`` and decoded by ``s * sinh(y / s)``, an exact inverse. Near the tool (``|d| << s``)
 the code is the offset itself; far away it grows like a logarithm. A linear code spends its
 normalised range on the approach moves (a TCP-relative target spans about 0.6 m across a coating
-episode), so a millimetre of the polishing path, where the offsets are a few mm, is 0.3% of it; with
-``s = 5 mm`` the same millimetre is about 2%.
+episode), so a millimetre of the polishing path, where the offsets are a few mm, is 0.17% of that
+range; with ``s = 5 mm`` the coded range is about 47 mm and the same millimetre about 2% of it.
 """
 
 from __future__ import annotations
