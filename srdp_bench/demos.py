@@ -36,6 +36,15 @@ JSON records ``noise_mm``. A
 policy trained on clean demonstrations never sees a state off the expert's path and so never
 learns to return to it; these demonstrations show it the way back from the errors its own chunks
 make.
+
+``--policy NAME [--checkpoint PATH]`` records on-policy relabelled episodes (DAgger; Ross et al.,
+2011; :mod:`srdp_bench.relabel`): the expert runs the episode, but in its process traverses the
+learned policy takes over each chunk with probability ``--policy-share``; the env runs the
+policy's actions there, and ``expert_actions`` holds the expert's command from every state the
+policy reached, the way back to its path. Each trajectory also gains ``policy_drove`` (T,) bool.
+An episode ends at its first failed stage (later states would pair the expert's plan with a
+workflow that moved on), and every episode is kept. The JSON records ``relabel`` (policy, the
+checkpoint's name and SHA-256, share).
 """
 
 from __future__ import annotations
@@ -54,6 +63,7 @@ import tyro
 from tqdm import tqdm
 
 from srdp_bench.atomic_io import FolderError, check_writable_folder
+from srdp_bench.policies import PolicyLoadError, UnknownPolicyError
 from srdp_bench.tasks import TASK_ENV_IDS, make_expert
 from srdp_bench.tasks.process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, I_VACUUM,
                                                  SL_P_LEFT, SL_P_RIGHT, SL_R_LEFT, SL_R_RIGHT)
@@ -121,6 +131,13 @@ class DemoConfig:
     record its own commands as ``expert_actions`` (0: clean demonstrations)"""
     noise_arms: str = "both"
     """which arms --noise-mm perturbs: both, spindle (the polishing arm, with the force noise) or gripper"""
+    policy: str = ""
+    """on-policy relabelling: this learned policy takes over the expert's process traverses, the expert's
+    commands are the labels (empty: the expert drives throughout)"""
+    checkpoint: Path | None = None
+    """--policy's checkpoint (default: its shipped one)"""
+    policy_share: float = 0.5
+    """probability that --policy runs a chunk that starts in a process traverse"""
 
     def __post_init__(self):
         if self.task not in TASK_ENV_IDS:
@@ -135,6 +152,16 @@ class DemoConfig:
             raise ValueError(f"--noise-arms must be one of {', '.join(NOISE_ARMS)}, got {self.noise_arms!r}")
         if self.noise_arms != "both" and self.noise_mm == 0:
             raise ValueError("--noise-arms needs --noise-mm > 0")
+        if not 0.0 < self.policy_share <= 1.0:
+            raise ValueError(f"--policy-share must lie in (0, 1], got {self.policy_share}")
+        if self.checkpoint is not None and not self.policy:
+            raise ValueError("--checkpoint needs --policy")
+        if self.policy and self.noise_mm > 0:
+            raise ValueError("--policy and --noise-mm are two ways of leaving the expert's path: choose one")
+        if self.policy == "expert":
+            raise ValueError("--policy names the learned policy that takes over from the expert, not the expert")
+        if self.checkpoint is not None and not self.checkpoint.is_file():
+            raise ValueError(f"--checkpoint {self.checkpoint}: no such file")
 
 
 def _labels(info: dict) -> tuple[int, np.ndarray, np.ndarray]:
@@ -161,6 +188,11 @@ def record(cfg: DemoConfig) -> Path:
     attempts = cfg.max_attempts or 2 * cfg.n
     noisy = _noisy_expert(env.unwrapped, cfg.noise_mm, NOISE_ARMS[cfg.noise_arms]) if cfg.noise_mm > 0 else None
     saved: list[dict] = []
+    try:
+        relabel, relabel_meta = _on_policy_expert(env, cfg) if cfg.policy else (None, None)
+    except BaseException:
+        env.close()
+        raise
     bar = tqdm(total=cfg.n, desc=f"demos {cfg.task}", unit="demo")
     try:
         for k in range(attempts):
@@ -168,15 +200,21 @@ def record(cfg: DemoConfig) -> Path:
                 break
             seed = cfg.seed + k
             obs, info = env.reset(seed=seed)
-            if noisy is None:
+            if relabel is not None:
+                relabel.reset(seed)
+            elif noisy is None:
                 expert = make_expert(env.unwrapped, seed)
             else:
                 noisy.reset(seed)
-            stage, act, proc, labels = [], [], [], []
+            stage, act, proc, labels, drove = [], [], [], [], []
             s, a, p = _labels(info)
             stage.append(s), act.append(a), proc.append(p)
             while True:
-                if noisy is None:
+                if relabel is not None:
+                    action, label, by_policy = relabel.act_labelled(obs)
+                    labels.append(label[0].cpu().numpy().astype(np.float32))
+                    drove.append(by_policy)
+                elif noisy is None:
                     action = expert.act(obs, info)
                 else:
                     action, label = noisy.act_labelled(obs)
@@ -186,14 +224,17 @@ def record(cfg: DemoConfig) -> Path:
                 stage.append(s), act.append(a), proc.append(p)
                 if bool(term.any()) or bool(trunc.any()):
                     break
+                if relabel is not None and bool((info["stage_done"][0] & ~info["stage_success"][0]).any()):
+                    break     # a failed stage: the expert's plan no longer matches the workflow
             ok = bool(info["success"][0])
-            keep = ok or cfg.keep_failed
+            keep = ok or cfg.keep_failed or relabel is not None
             env.flush_trajectory(save=keep)
             if keep:
                 saved.append(dict(seed=seed, success=ok, stage=np.array(stage, dtype=np.int64),
                                   activity=np.stack(act), process=np.stack(proc),
                                   stage_success={n: bool(info["stage_success"][0, i]) for i, n in enumerate(stage_names)},
-                                  expert_actions=np.stack(labels) if labels else None))
+                                  expert_actions=np.stack(labels) if labels else None,
+                                  policy_drove=np.array(drove, dtype=bool) if relabel is not None else None))
                 bar.update(1)
             bar.set_postfix(tried=k + 1)
     finally:
@@ -206,7 +247,7 @@ def record(cfg: DemoConfig) -> Path:
     _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version,
                 actions=dict(action_layout=layout, control_freq=int(env.unwrapped.cfg.control_freq),
                              action_note=ACTION_NOTE, noise_mm=cfg.noise_mm,
-                             noise_arms=cfg.noise_arms if cfg.noise_mm > 0 else None))
+                             noise_arms=cfg.noise_arms if cfg.noise_mm > 0 else None, relabel=relabel_meta))
     packed = cfg.out / f"{tmp_name}.packed.h5"
     _compressed_copy(tmp_h5, packed)
     tmp_h5.unlink()
@@ -223,6 +264,21 @@ def _noisy_expert(env, sigma_mm: float, arms: tuple[int, ...] = (0, 1)):
     from srdp_bench.tolerance import DEFAULT_FILE, NoiseModel, NoisyExpert, StudyFile
 
     return NoisyExpert(env, NoiseModel(sigma_mm, **StudyFile.load(DEFAULT_FILE).noise, arms=arms))
+
+
+def _on_policy_expert(env, cfg: DemoConfig):
+    """The relabelling driver for ``--policy`` and what the JSON records of it."""
+    import hashlib
+
+    from srdp_bench.policies import make_policy
+    from srdp_bench.relabel import OnPolicyExpert
+
+    policy = make_policy(cfg.policy, env.unwrapped, cfg.task, cfg.checkpoint)
+    meta = dict(policy=cfg.policy, share=cfg.policy_share, checkpoint=None, checkpoint_sha256=None)
+    if cfg.checkpoint is not None:
+        meta.update(checkpoint=cfg.checkpoint.name,
+                    checkpoint_sha256=hashlib.sha256(cfg.checkpoint.read_bytes()).hexdigest())
+    return OnPolicyExpert(env, policy, cfg.policy_share), meta
 
 
 def _compressed_copy(src: Path, dst: Path) -> None:
@@ -262,6 +318,8 @@ def _add_labels(h5_path: Path, json_path: Path, saved: list[dict], stage_names: 
                     raise RuntimeError(f"expert_actions {row['expert_actions'].shape} != actions "
                                        f"{group['actions'].shape} in traj_{ep['episode_id']}")
                 group.create_dataset("expert_actions", data=row["expert_actions"])
+            if row.get("policy_drove") is not None:
+                group.create_dataset("policy_drove", data=row["policy_drove"])
             ep.update(stage_success=row["stage_success"], workflow_success=row["success"])
     env_id = meta["env_info"]["env_id"]
     if ":" not in env_id:
@@ -284,6 +342,9 @@ def main(cfg: DemoConfig) -> int:
         path = record(cfg)
     except OSError as exc:
         print(f"error: --out {cfg.out}: cannot write the demonstrations there ({exc.strerror or exc})", file=sys.stderr)
+        return 2
+    except (UnknownPolicyError, PolicyLoadError) as exc:
+        print(f"error: --policy {cfg.policy}: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {path} and {path.with_suffix('.json')}")
     return 0

@@ -50,16 +50,19 @@ from srdp_bench.diffusion.ema import EMA
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.normalizer import MinMaxNormalizer
 from srdp_bench.diffusion.policy import DiffusionPolicy, bare_env_id
+from srdp_bench.policies import PolicyLoadError
 
 # Fields that may differ between a run and its --resume (they do not change the result).
 RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every", "progress",
-                      "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos")
+                      "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos", "init_from")
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
 POSITION_TARGETS = ("tcp", "workpiece", "workpiece-tcp-z", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
 TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
 TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
 NORMALIZER_FIT_WINDOWS = 20000   # windows the action normaliser is fitted on (evenly spaced)
+#: config fields that shape the codec and normalisers: --init-from takes those from its checkpoint
+CODEC_FIELDS = ("position_targets", "compand_mm", "rotvec_starts", "binary_dims", "norm_quantile", "obs_clamp")
 
 
 def task_env_ids() -> dict[str, str]:
@@ -132,6 +135,10 @@ class TrainConfig:
     """dtype of the weights in the exported checkpoint (float16 halves the file)"""
     resume: bool = False
     """continue from <out>/last.pt"""
+    init_from: Path | None = None
+    """start from this exported checkpoint's weights, action codec and normalisers instead of fitting
+    them on --demos (fine-tuning: a DAgger round on the aggregated data); the policy, the model and
+    method configs and the codec options must be the checkpoint's"""
     stop_after: int = 0
     """end this session after N more steps (checkpointed; continue with --resume); 0: run to --steps"""
     progress: bool = True
@@ -172,6 +179,10 @@ class TrainConfig:
             raise ValueError("need 0 <= --norm-quantile < 0.5 and --obs-clamp > 0")
         if self.device != "cpu" and not self.device.startswith("cuda"):
             raise ValueError(f"--device must be cpu or cuda[:N], got {self.device!r}")
+        if self.init_from is not None:
+            self.init_from = Path(self.init_from)
+            if not self.init_from.is_file():
+                raise ValueError(f"--init-from {self.init_from}: no such file")
 
     @property
     def env_id(self) -> str:
@@ -196,7 +207,7 @@ class TrainConfig:
                 continue
             if k == "model" and isinstance(v, dict):
                 v = DiffusionConfig.from_dict(v)
-            elif k in ("out", "export") and v is not None:
+            elif k in ("out", "export", "init_from") and v is not None:
                 v = Path(v)
             elif isinstance(v, list):
                 v = tuple(v)
@@ -416,11 +427,19 @@ class Run:
         if len(self.ds) < 1:
             raise ValueError("the dataset has no windows")
         self._check_data()
-        self.codec = self.trainer.codec(cfg, self.ds)
-        self.normalizers = self.trainer.fit_normalizers(cfg, self.ds, self.codec)
+        init = self._init_payload() if cfg.init_from is not None else None
+        if init is None:
+            self.codec = self.trainer.codec(cfg, self.ds)
+            self.normalizers = self.trainer.fit_normalizers(cfg, self.ds, self.codec)
+        else:
+            self.codec = ActionCodec.from_state_dict(init["action_codec"])
+            self.normalizers = {k: MinMaxNormalizer.from_state_dict(v) for k, v in init["normalizer"].items()}
         torch.manual_seed(cfg.seed)
         self.obs_shape = (self.ds.obs_dim,)
-        self.model = self.trainer.build_model(cfg, self.obs_shape, self.codec.encoded_dim).to(self.device)
+        self.model = self.trainer.build_model(cfg, self.obs_shape, self.codec.encoded_dim)
+        if init is not None:
+            self.model.load_state_dict({k: (v.float() if v.is_floating_point() else v) for k, v in init["model"].items()})
+        self.model = self.model.to(self.device)
         self.ema = EMA(self.model, power=cfg.ema_power, max_decay=cfg.ema_max_decay)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas),
                                      weight_decay=cfg.weight_decay)
@@ -453,12 +472,40 @@ class Run:
         if meta["task_version"] and now and meta["task_version"] != now and not meta["task_version"].startswith("synthetic"):
             warnings.warn(f"demos were recorded with task version {meta['task_version']}, the task file is now {now}")
 
+    def _init_payload(self) -> dict[str, Any]:
+        """The --init-from checkpoint, refused unless it is this run's policy, task, model and codec."""
+        path, cfg = self.cfg.init_from, self.cfg
+        try:
+            p = load_checkpoint(path, policy=cfg.policy, kind="export")
+        except PolicyLoadError as exc:
+            raise ValueError(f"--init-from: {exc}") from exc
+        saved = p["meta"].get("train_config") or {}
+        mine = cfg.to_dict()
+        # a field the checkpoint's run did not have (or binary dims left to the data) takes its value
+        diff = [f"--{k.replace('_', '-')}: {saved[k]!r} there, {mine[k]!r} here" for k in CODEC_FIELDS
+                if k in saved and mine[k] is not None and saved[k] != mine[k]]
+        if p["model_config"] != cfg.model.to_dict():
+            diff.append("the model config")
+        method, method_here = dict(p.get("method_config") or {}), self.trainer.method_config(cfg)
+        diff += [f"{k}: {method[k]!r} there, {method_here.get(k)!r} here" for k in method if method[k] != method_here.get(k)]
+        if p["meta"].get("task") not in (None, cfg.task):
+            diff.append(f"task: {p['meta']['task']!r} here {cfg.task!r}")
+        if tuple(p["obs_shape"]) != (self.ds.obs_dim,) or int(p["action_dim"]) != self.ds.action_dim:
+            diff.append(f"observation/action sizes {tuple(p['obs_shape'])}/{p['action_dim']}, the demos' "
+                        f"({self.ds.obs_dim},)/{self.ds.action_dim}")
+        if diff:
+            raise ValueError(f"--init-from {path}: the checkpoint does not fit this run ({'; '.join(diff)})")
+        import hashlib
+        self.init_record = dict(name=path.name, sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
+                                step=p["meta"].get("step"))
+        return p
+
     # -------------------------------------------------------------- checkpoints
     def _meta(self) -> dict[str, Any]:
         m = self.ds.meta
         config = self.cfg.to_dict()  # a checkpoint is shared: no path of this machine goes into it
         config.update(out=shareable_path(config["out"]), export=shareable_path(config["export"]),
-                      demos=[shareable_path(p) for p in config["demos"]])
+                      init_from=shareable_path(config["init_from"]), demos=[shareable_path(p) for p in config["demos"]])
         data = self.ds.data_record()
         data["files"] = [{**f, "path": shareable_path(f["path"])} for f in data["files"]]
         return dict(env_id=m["env_id"] or self.cfg.env_id, task=self.cfg.task,
@@ -469,6 +516,7 @@ class Run:
                     train_s=round(self.train_s, 3), wall_s=round(self.wall_s, 3),
                     samples_per_s=self.samples_per_s, loss_ema=self.loss_avg,
                     num_parameters=sum(p.numel() for p in self.model.parameters()),
+                    init_from=getattr(self, "init_record", None),
                     versions=_versions(), python=platform.python_version(),
                     created_utc=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
 

@@ -91,6 +91,14 @@ class ScriptedExpert:
                 plan.left_z_offset = -self.env.cfg["press"]["entry_depth"]
                 plan.support_filt = float(self.env.support_force[i])
 
+    def follows_scene(self, i: int) -> bool:
+        """Whether env i's plan is in a phase whose command is a feedback law of the scene: a process
+        traverse, which follows the path from wherever the tool is and never falls back. There the
+        expert labels any state a learned policy leads it to (on-policy relabelling); elsewhere its
+        phase checks assume it drove the arms itself."""
+        plan = self.plans[i]
+        return plan.pause_left <= 0 and plan.phase.endswith("_traverse")
+
     def _entry_phase(self, i: int, stage: int) -> str:
         """Hook: the first phase of stage ``stage`` (set any plan fields that phase needs)."""
         raise NotImplementedError

@@ -78,6 +78,40 @@ def test_resume_reproduces_the_uninterrupted_run(demos, tmp_path):
     assert main(args(demos, a, "--steps", "10")) == 2
 
 
+def test_init_from_fine_tunes_the_checkpoint_and_refuses_one_that_does_not_fit(demos, tmp_path, capsys, monkeypatch):
+    base = tmp_path / "base"
+    assert main(args(demos, base, "--steps", "6", "--seed", "1")) == 0   # another seed: other initial weights
+    start = load_checkpoint(base / "final.pt", kind="export")
+    tuned = tmp_path / "tuned"
+    assert main(args(demos, tuned, "--steps", "1", "--lr", "1e-12", "--init-from", str(base / "final.pt"))) == 0
+    ship = load_checkpoint(tuned / "final.pt", kind="export")
+    assert ship["action_codec"] == start["action_codec"]
+    for key, state in start["normalizer"].items():
+        for name, value in state.items():
+            same = torch.equal(ship["normalizer"][key][name], value) if torch.is_tensor(value) else \
+                ship["normalizer"][key][name] == value
+            assert same, (key, name)
+    for k, v in start["model"].items():   # one step at a vanishing rate: still the checkpoint's weights
+        assert torch.allclose(ship["model"][k].float(), v.float(), atol=2e-3), k
+    assert main(args(demos, tmp_path / "plain", "--steps", "1", "--lr", "1e-12")) == 0
+    fresh = load_checkpoint(tmp_path / "plain" / "final.pt", kind="export")["model"]
+    assert any(not torch.allclose(fresh[k].float(), v.float(), atol=1e-2) for k, v in start["model"].items()
+               if v.is_floating_point()), "without --init-from the same step is not the checkpoint"
+    init = ship["meta"]["init_from"]
+    assert init == {"name": "final.pt", "sha256": sha256_file(base / "final.pt"), "step": 6}
+    capsys.readouterr()
+    assert main(args(demos, tmp_path / "q", "--steps", "1", "--norm-quantile", "0.01",
+                     "--init-from", str(base / "final.pt"))) == 2
+    assert "--norm-quantile: 0.005 there, 0.01 here" in capsys.readouterr().err
+    assert main(args(demos, tmp_path / "m", "--steps", "1", "--model.down-dims", "16", "16",
+                     "--init-from", str(base / "final.pt"))) == 2
+    assert "the model config" in capsys.readouterr().err
+    monkeypatch.chdir(tmp_path)    # a short name: the message is not wrapped
+    assert main(args(demos, tmp_path / "n", "--steps", "1", "--init-from", "none.pt")) == 2
+    err = capsys.readouterr().err
+    assert "--init-from" in err and "no such file" in err
+
+
 def test_a_run_saved_before_an_option_existed_resumes_with_its_default(demos, tmp_path):
     """A field added to the config later (here ``compand_mm``) is absent from an older run's saved config;
     that run used the default, so --resume goes on, and a non-default value is still refused."""
