@@ -77,6 +77,7 @@ FAULTS = {
     "clean_first": "after stabilisation grasps the vacuum and cleans before any polishing",
 }
 EDGE_CUT_OFFSET = 0.003    # m, disc centre to hole edge under the edge_cut fault
+TRAVERSE_MAX_LEAD = 0.004  # m of path the traverse point may run ahead of the tool's nearest point
 
 
 class CoatingExpert(ScriptedExpert):
@@ -227,11 +228,13 @@ class CoatingExpert(ScriptedExpert):
             v = self._feed(plan, st)
             plan.travelled += v * self.dt
             # follow the tool, but never fall back or stall: a target offset (a policy's chunk error)
-            # at a corner can make the nearest curve point stand still while the disc presses on
+            # at a corner can make the nearest curve point stand still while the disc presses on; nor run
+            # away from a tool that does not follow (a policy that drives it: the label stays near the tool)
             near = self._nearest_phase(i, region, offset)
             ahead = ((near - plan.path_phase) * s.directions[k] + 0.5) % 1.0 - 0.5
             min_step = 0.5 * v * self.dt / perim
-            plan.path_phase = near if ahead >= min_step else (plan.path_phase + s.directions[k] * min_step) % 1.0
+            step_on = min(min_step, ahead + TRAVERSE_MAX_LEAD / perim)
+            plan.path_phase = near if ahead >= min_step else (plan.path_phase + s.directions[k] * step_on) % 1.0
             look = plan.path_phase + s.directions[k] * 0.006 / perim
             p, n = self._region_point(i, region, look, offset, 0.0)
             a[SL_P_RIGHT] = p

@@ -32,9 +32,24 @@ class SidewaysExpert(Policy):
         return a
 
 
+class StallingExpert(SidewaysExpert):
+    """The expert's commands with the polishing arm held where it is: a policy that stops on the path."""
+
+    def act(self, obs):
+        self.calls += 1
+        a = self.expert.act(obs).clone()
+        a[:, 3:6] = self.env.controller.ref_pos[:, 1].to(a)
+        return a
+
+
 @register_policy("test-sideways-expert")
 def _make(env, task, checkpoint):
     return SidewaysExpert(env)
+
+
+@register_policy("test-stalling-expert")
+def _make_stalling(env, task, checkpoint):
+    return StallingExpert(env)
 
 
 def test_the_policy_runs_the_traverses_and_the_expert_labels_every_step(tmp_path):
@@ -53,6 +68,17 @@ def test_the_policy_runs_the_traverses_and_the_expert_labels_every_step(tmp_path
     polish = [i for i, n in enumerate(meta["stage_names"]) if n.endswith("_polishing")]
     assert set(np.unique(stage[:-1][drove])) <= set(polish)
     assert (label[drove, 15] > 0).all() and (process[:-1][drove, 0] > 0.5).mean() > 0.9
+
+
+def test_the_labels_stay_near_a_tool_that_stops(tmp_path):
+    """The expert's traverse point may lead the tool a little (around corners), but does not run away
+    from a tool that stands still: its label is a way back from the state the policy left."""
+    record(DemoConfig(task="coating", n=1, out=tmp_path, seed=25, policy="test-stalling-expert", policy_share=1.0))
+    with h5py.File(tmp_path / "coating_expert.h5", "r") as f:
+        executed, label, drove = f["traj_0/actions"][()], f["traj_0/expert_actions"][()], f["traj_0/policy_drove"][()]
+    assert drove.sum() > 100
+    lead = np.linalg.norm(label[drove, 3:6] - executed[drove, 3:6], axis=1)
+    assert lead.max() < 0.015, f"the label runs {lead.max() * 1000:.0f} mm ahead of the stalled tool"
 
 
 def test_bad_relabelling_options_are_refused_in_one_line(tmp_path, capsys):
