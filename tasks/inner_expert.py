@@ -433,15 +433,15 @@ class InnerExpert(ScriptedExpert):
         lines = RASTER_LINES if s.raster_dir > 0 else tuple(reversed(RASTER_LINES))
         step = plan.phase[3:]
         x_dir = 1.0 if plan.line % 2 == 0 else -1.0
-        if step == "approach":
+        if step == "approach":   # the first line starts where it should (wall_hit overshoots its ends only)
             plan.line, plan.on_line = 0, False
-            p = self._boss_point(i, -half, lines[0], 0.03)
+            p = self._boss_point(i, -RASTER_HALF, lines[0], 0.03)
             a[SL_P_RIGHT] = p
             a[I_SPINDLE], a[I_OMEGA] = 1.0, self._rpm(st)
             if torch.linalg.norm(right - p) < 0.004:
                 self._go(plan, "bo_descend")
         elif step == "descend":
-            a[SL_P_RIGHT] = self._boss_point(i, -half, lines[0], 0.0)
+            a[SL_P_RIGHT] = self._boss_point(i, -RASTER_HALF, lines[0], 0.0)
             self._process_cmd(a, plan, st, s.force)
             if float(env.force_meas[i]) > 0.6 * self._force(st, s.force):
                 self._go(plan, "bo_traverse")

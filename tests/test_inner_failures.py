@@ -20,9 +20,15 @@ def env():
     e.close()
 
 
-def run(env, seed, faults=(), until=lambda info: False):
+def run(env, seed, faults=(), until=lambda info: False, start=0):
+    """The expert's episode on ``seed``; ``start``: enter that stage straight away (the skip hook), so a
+    test of one stage does not hang on how the earlier ones went."""
     obs, info = env.reset(seed=seed)
     expert = make_expert(env.unwrapped, seed=seed, faults=faults)
+    if start:
+        env.unwrapped.skip_to_stage(start)
+        expert.on_prompt(start)
+        obs = env.unwrapped.get_obs(env.unwrapped.get_info())
     for _ in range(env.unwrapped.cfg.max_episode_steps):
         obs, _, term, trunc, info = env.step(expert.act(obs))
         if until(info) or bool(term.any()) or bool(trunc.any()):
@@ -61,7 +67,7 @@ def test_section_put_down_off_the_fixture_is_a_transport_deviation(env):
 
 
 def test_raster_into_the_cavity_wall_is_a_wall_collision(env):
-    info = run(env, seed=14, faults=("wall_hit",), until=ended(BOSS))
+    info = run(env, seed=14, faults=("wall_hit",), until=ended(BOSS), start=BOSS)
     assert "wall_collision" in flags_of(env, info, BOSS)
     assert category(info, BOSS) == CATEGORY_CODES["OTH"]
     assert int(info["wall_collision_steps"][0]) >= 2
