@@ -4,8 +4,8 @@ Reads the files ``python -m srdp_bench.demos`` writes (``<task>_expert.h5`` + ``
 trajectory group ``traj_k`` the flat state observations ``obs`` (T+1, D) (entry 0 = the reset
 observation), ``actions`` (T, A) and, when present, the labels aligned with ``obs``: ``stage``
 (T+1,), ``activity`` (T+1, S), ``process`` (T+1, K). Everything is held in memory (a few MB).
-A noise-injected trajectory (``demos --noise-mm``) also has ``expert_actions`` (T, A), the
-expert's own commands; they replace ``actions`` as the training targets.
+A noise-injected or on-policy relabelled trajectory (``demos --noise-mm`` or ``--policy``) also has
+``expert_actions`` (T, A), the expert's own commands; they replace ``actions`` as the training targets.
 
 A window is one control step ``t`` in ``0..T-1`` of one trajectory (the paper's A_t starts at t):
 

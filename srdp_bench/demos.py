@@ -268,16 +268,15 @@ def _noisy_expert(env, sigma_mm: float, arms: tuple[int, ...] = (0, 1)):
 
 def _on_policy_expert(env, cfg: DemoConfig):
     """The relabelling driver for ``--policy`` and what the JSON records of it."""
-    import hashlib
-
     from srdp_bench.policies import make_policy
+    from srdp_bench.provenance import sha256_file
     from srdp_bench.relabel import OnPolicyExpert
 
     policy = make_policy(cfg.policy, env.unwrapped, cfg.task, cfg.checkpoint)
     meta = dict(policy=cfg.policy, share=cfg.policy_share, checkpoint=None, checkpoint_sha256=None)
     if cfg.checkpoint is not None:
         meta.update(checkpoint=cfg.checkpoint.name,
-                    checkpoint_sha256=hashlib.sha256(cfg.checkpoint.read_bytes()).hexdigest())
+                    checkpoint_sha256=sha256_file(cfg.checkpoint))
     return OnPolicyExpert(env, policy, cfg.policy_share), meta
 
 

@@ -42,7 +42,7 @@ from torch import nn
 
 from srdp_bench import MissingExtraError
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.provenance import shareable_path
+from srdp_bench.provenance import sha256_file, shareable_path
 from srdp_bench.diffusion.codec import ActionCodec, PlanarFrame
 from srdp_bench.atomic_io import atomic_write_bytes, atomic_write_text, check_writable_folder
 from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
@@ -489,15 +489,13 @@ class Run:
         method, method_here = dict(p.get("method_config") or {}), self.trainer.method_config(cfg)
         diff += [f"{k}: {method[k]!r} there, {method_here.get(k)!r} here" for k in method if method[k] != method_here.get(k)]
         if p["meta"].get("task") not in (None, cfg.task):
-            diff.append(f"task: {p['meta']['task']!r} here {cfg.task!r}")
+            diff.append(f"task: {p['meta']['task']!r} there, {cfg.task!r} here")
         if tuple(p["obs_shape"]) != (self.ds.obs_dim,) or int(p["action_dim"]) != self.ds.action_dim:
             diff.append(f"observation/action sizes {tuple(p['obs_shape'])}/{p['action_dim']}, the demos' "
                         f"({self.ds.obs_dim},)/{self.ds.action_dim}")
         if diff:
             raise ValueError(f"--init-from {path}: the checkpoint does not fit this run ({'; '.join(diff)})")
-        import hashlib
-        self.init_record = dict(name=path.name, sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
-                                step=p["meta"].get("step"))
+        self.init_record = dict(name=path.name, sha256=sha256_file(path), step=p["meta"].get("step"))
         return p
 
     # -------------------------------------------------------------- checkpoints
