@@ -28,11 +28,8 @@ class OnPolicyExpert:
     """The task's scripted expert with ``policy`` taking over its scene-following phases.
 
     ``env``: the task env (one sub-env); ``share``: probability in (0, 1] that the policy runs a
-    chunk that starts inside such a phase. :attr:`policy_steps` counts the steps the policy drove in
-    the current episode.
+    chunk that starts inside such a phase.
     """
-
-    privileged = True
 
     def __init__(self, env, policy: Policy, share: float):
         from srdp_bench.tasks import make_expert
@@ -48,13 +45,12 @@ class OnPolicyExpert:
         self.rng = np.random.default_rng(0)
         self.step = 0
         self.driving = False
-        self.policy_steps = 0
 
     def reset(self, seed: int | None = None) -> None:
         self.expert.reset(seed)
         self.policy.reset(seed)
         self.rng = np.random.default_rng([int(seed or 0), int(round(self.share * 1000))])
-        self.step, self.driving, self.policy_steps = 0, False, 0
+        self.step, self.driving = 0, False
 
     def act_labelled(self, obs) -> tuple[torch.Tensor, torch.Tensor, bool]:
         """(executed, label, policy_drove): the action the env runs and the expert's command, each
@@ -67,6 +63,5 @@ class OnPolicyExpert:
         self.driving = self.driving and feedback    # the expert takes back as soon as it leaves the phase
         self.step += 1
         if self.driving:
-            self.policy_steps += 1
             return proposed, label.clone(), True
         return label, label.clone(), False

@@ -438,7 +438,7 @@ class Run:
         self.obs_shape = (self.ds.obs_dim,)
         self.model = self.trainer.build_model(cfg, self.obs_shape, self.codec.encoded_dim)
         if init is not None:
-            self.model.load_state_dict({k: (v.float() if v.is_floating_point() else v) for k, v in init["model"].items()})
+            self.model.load_state_dict(cast_state_dict(init["model"], torch.float32))
         self.model = self.model.to(self.device)
         self.ema = EMA(self.model, power=cfg.ema_power, max_decay=cfg.ema_max_decay)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas),
