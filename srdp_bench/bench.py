@@ -19,7 +19,9 @@ Measures, in one process:
     (p50/p95 over ``--chunks`` chunks after ``--chunk-warmup`` untimed ones, in the task env, one
     torch thread as in evaluation) and its training throughput (samples/s of the real training
     step over ``--train-steps`` steps after ``--train-warmup``, ``--train-threads`` threads), from
-    ``--checkpoint`` or the policy's shipped checkpoint; see :mod:`srdp_bench.policy_bench`.
+    ``--checkpoint`` (``PATH``, or ``NAME=PATH`` per policy) or the policy's shipped checkpoint;
+    see :mod:`srdp_bench.policy_bench`. Chunks are sampled with the frozen denoiser graph
+    (:mod:`srdp_bench.diffusion.frozen`); ``--sampling frozen eager`` times both backends in one run.
     Several names are measured in the same run, their latency chunks interleaved (one chunk of each
     policy in turn, each in its own env) so that load drift hits them alike; latency is measured
     from the entry state of ``--latency-stage`` (default: the first polishing stage, where SRDP's
@@ -57,6 +59,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
+from srdp_bench.diffusion.frozen import SAMPLING_BACKENDS  # noqa: E402
+
 #: task name (``--task``) -> gymnasium env id. The one place that names the tasks.
 TASK_ENV_IDS: dict[str, str] = {
     "coating": "CoatingPolishing-v1",
@@ -68,7 +72,7 @@ TASK_EXPERTS: dict[str, str] = {
     "inner": "srdp_bench.tasks.inner_expert:InnerExpert",
 }
 BASELINE_ENV_ID = "TwoRobotStackCube-v1"
-STEP_BUDGET_RATIO = 1.5  # ours / baseline, median control-step time
+STEP_BUDGET_RATIO = 1.2  # ours / baseline, median control-step time
 EXPERT_BUDGET_S = 10.0  # wall time of one scripted-expert episode
 ENV_KWARGS: dict[str, Any] = dict(obs_mode="state", sim_backend="physx_cpu", render_backend="none")
 
@@ -97,8 +101,12 @@ class BenchConfig:
     """write all raw timings and system info to this JSON file"""
     policy: tuple[str, ...] = ()
     """also time these policies' action-chunk latency and training throughput (e.g. dp)"""
-    checkpoint: Path | None = None
-    """checkpoint for --policy (default: the policy's shipped checkpoint for the task)"""
+    checkpoint: tuple[str, ...] = ()
+    """checkpoints for --policy: PATH (with one policy) or NAME=PATH per policy (default: the policy's
+    shipped checkpoint for the task)"""
+    sampling: tuple[str, ...] = ("frozen",)
+    """denoiser backends to time each policy's chunks with (frozen, eager); with both, the chunks of
+    every policy under each backend are interleaved in the same run"""
     chunks: int = 50
     """timed action chunks per policy"""
     latency_stage: str | None = "auto"
@@ -115,8 +123,30 @@ class BenchConfig:
     """do not time the env control step"""
 
 
-LATENCY_BUDGET_RATIO = 1.25   # a constrained policy's chunk latency / DP's, p50 in the same run
+LATENCY_BUDGET_RATIO = 1.15   # a constrained policy's chunk latency / DP's, p50 in the same run
+CHUNK_BUDGET_MS = 20.0        # DP's chunk latency p50 on one torch thread (frozen sampling)
 PROJECTION_BUDGET_MS = 1.0    # SRDP's projection time per chunk, p95
+
+
+def policy_checkpoints(cfg: "BenchConfig") -> dict[str, Path]:
+    """``{policy: checkpoint}`` from ``--checkpoint`` (PATH with one policy, else NAME=PATH entries)."""
+    if not cfg.checkpoint:
+        return {}
+    if not cfg.policy:
+        raise ValueError("--checkpoint needs --policy")
+    if len(cfg.checkpoint) == 1 and "=" not in cfg.checkpoint[0]:
+        if len(cfg.policy) != 1:
+            raise ValueError("--checkpoint PATH needs exactly one --policy; give NAME=PATH per policy")
+        return {cfg.policy[0]: Path(cfg.checkpoint[0])}
+    out: dict[str, Path] = {}
+    for entry in cfg.checkpoint:
+        name, sep, path = entry.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--checkpoint {entry!r}: with several entries each must be NAME=PATH")
+        if name not in cfg.policy:
+            raise ValueError(f"--checkpoint {entry!r}: {name!r} is not one of --policy {' '.join(cfg.policy)}")
+        out[name] = Path(path)
+    return out
 
 
 def latency_stage(cfg: "BenchConfig") -> str | None:
@@ -131,11 +161,15 @@ def latency_stage(cfg: "BenchConfig") -> str | None:
 
 
 def latency_ratios(policies: dict[str, dict]) -> dict[str, float]:
-    """p50 chunk latency of every non-DP chunked policy over DP's, when DP was measured in the same run."""
-    if "dp" not in policies:
-        return {}
-    base = policies["dp"]["chunk_latency"]["p50_ms"]
-    return {n: r["chunk_latency"]["p50_ms"] / base for n, r in policies.items() if n != "dp"}
+    """p50 chunk latency of every non-DP chunked policy over DP's with the same sampling backend, when
+    DP was measured in the same run (keys ``name`` or ``name@backend``, as :func:`srdp_bench.policy_bench.latency_key` makes them)."""
+    out = {}
+    for key, r in policies.items():
+        name, sep, backend = key.partition("@")
+        base = policies.get("dp" + sep + backend)
+        if name != "dp" and base is not None:
+            out[key] = r["chunk_latency"]["p50_ms"] / base["chunk_latency"]["p50_ms"]
+    return out
 
 
 def task_env_id(task: str) -> str:
@@ -355,20 +389,24 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             record["expert"] = ex
 
     if cfg.policy:
-        from srdp_bench.policy_bench import measure_chunk_latencies, measure_train_throughput
+        from srdp_bench.policy_bench import latency_key, measure_chunk_latencies, measure_train_throughput
 
         names = list(dict.fromkeys(cfg.policy))
         print(f"policies {', '.join(names)}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} "
               f"warm-up, interleaved chunk by chunk)")
-        lats = measure_chunk_latencies(names, cfg.task, {names[0]: cfg.checkpoint} if cfg.checkpoint else None,
-                                       chunks=cfg.chunks, warmup=cfg.chunk_warmup, seed=cfg.seed,
-                                       env_kwargs=ENV_KWARGS, stage=latency_stage(cfg))
+        checkpoints = policy_checkpoints(cfg)
+        backends = list(dict.fromkeys(cfg.sampling))
+        lats = measure_chunk_latencies(names, cfg.task, checkpoints, chunks=cfg.chunks, warmup=cfg.chunk_warmup,
+                                       seed=cfg.seed, env_kwargs=ENV_KWARGS, stage=latency_stage(cfg),
+                                       backends=backends)
         record["policies"] = {}
         for name in names:
             print(f"policy {name}: training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
-            thr = measure_train_throughput(name, cfg.task, cfg.checkpoint, steps=cfg.train_steps,
+            thr = measure_train_throughput(name, cfg.task, checkpoints.get(name), steps=cfg.train_steps,
                                            warmup=cfg.train_warmup, threads=cfg.train_threads)
-            record["policies"][name] = {"chunk_latency": lats[name], "train_throughput": thr}
+            for backend in backends:
+                record["policies"][latency_key(name, backend, backends)] = {
+                    "chunk_latency": lats[latency_key(name, backend, backends)], "train_throughput": thr}
 
     # ---- table ----
     if "step" in record:
@@ -391,11 +429,11 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
               f"{_verdict(ex['within_budget'])}")
     if "policies" in record:
         print()
-        print(f"{'policy':<12}{'chunk p50 ms':>13}{'p95 ms':>9}{'ms/step':>9}{'threads':>9}"
+        print(f"{'policy':<20}{'chunk p50 ms':>13}{'p95 ms':>9}{'ms/step':>9}{'threads':>9}"
               f"{'train samples/s':>17}{'threads':>9}")
         for name, r in record["policies"].items():
             lat, thr = r["chunk_latency"], r["train_throughput"]
-            print(f"{name:<12}{lat['p50_ms']:>13.2f}{lat['p95_ms']:>9.2f}{lat['per_step_ms']:>9.2f}{lat['threads']:>9}"
+            print(f"{name:<20}{lat['p50_ms']:>13.2f}{lat['p95_ms']:>9.2f}{lat['per_step_ms']:>9.2f}{lat['threads']:>9}"
                   f"{thr['samples_per_s']:>17.1f}{thr['threads']:>9}")
         print(f"(latency episodes start in: {latency_stage(cfg) or 'the workflow start'}; ms/step = mean over every act call)")
         for name, r in record["policies"].items():
@@ -405,6 +443,11 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
                 if part == "projection":
                     line += f" (budget {PROJECTION_BUDGET_MS:.0f} ms at p95) {_verdict(st['p95_ms'] <= PROJECTION_BUDGET_MS)}"
                 print(line)
+        for name, r in record["policies"].items():
+            lat = r["chunk_latency"]
+            if lat["policy"] == "dp" and lat.get("sampling", "frozen") == "frozen" and lat["threads"] == 1:
+                print(f"chunk latency {name} p50: {lat['p50_ms']:.1f} ms (budget {CHUNK_BUDGET_MS:.0f} ms) "
+                      f"{_verdict(lat['p50_ms'] <= CHUNK_BUDGET_MS)}")
         ratios = latency_ratios(record["policies"])
         for name, ratio in ratios.items():
             print(f"chunk latency {name} / dp (p50, same run): {ratio:.2f}x (budget {LATENCY_BUDGET_RATIO:.2f}x) "
@@ -426,8 +469,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if cfg.chunks < 1 or cfg.chunk_warmup < 0 or cfg.train_steps < 1 or cfg.train_warmup < 0 or cfg.train_threads < 1:
             raise ValueError("need --chunks >= 1, --chunk-warmup >= 0, --train-steps >= 1, --train-warmup >= 0, "
                              "--train-threads >= 1")
-        if cfg.checkpoint is not None and len(cfg.policy) != 1:
-            raise ValueError("--checkpoint needs exactly one --policy")
+        policy_checkpoints(cfg)
+        bad = [b for b in cfg.sampling if b not in SAMPLING_BACKENDS]
+        if bad or not cfg.sampling:
+            raise ValueError(f"--sampling {' '.join(bad)}: valid backends are {', '.join(SAMPLING_BACKENDS)}")
     except ValueError as e:
         print(f"srdp_bench.bench: {e}", file=sys.stderr)
         return 2

@@ -26,6 +26,13 @@ from typing import Any
 
 import torch
 
+from srdp_bench.diffusion.frozen import sampling_backend
+
+
+def latency_key(name: str, backend: str, backends: list[str]) -> str:
+    """The result key of a policy's latency: its name, or ``name@backend`` when several backends ran."""
+    return name if len(backends) == 1 else f"{name}@{backend}"
+
 
 def _quantile(xs: list[float], q: float) -> float:
     s = sorted(xs)
@@ -44,14 +51,14 @@ class _ChunkTimer:
     calls) up to and including the next ``act`` that predicts a chunk, and records the timings."""
 
     def __init__(self, policy_name: str, task: str, checkpoint: Path | None, seed: int, env_kwargs: dict,
-                 stage: str | None):
+                 stage: str | None, backend: str = "frozen", key: str | None = None):
         import gymnasium as gym
 
         import srdp_bench.tasks  # noqa: F401  (registers the envs)
         from srdp_bench.policies import make_policy
         from srdp_bench.tasks import TASK_ENV_IDS
 
-        self.name, self.seed = policy_name, seed
+        self.name, self.seed, self.backend, self.key = policy_name, seed, backend, key or policy_name
         self.env = gym.make(TASK_ENV_IDS[task], **env_kwargs)
         self.policy = make_policy(policy_name, self.env, task, checkpoint)
         if not hasattr(self.policy, "queue"):
@@ -81,9 +88,10 @@ class _ChunkTimer:
     def next_chunk(self, record: bool) -> None:
         while True:
             new_chunk = self.policy.queue.empty
-            t0 = time.perf_counter()
-            action = self.policy.act(self.obs)
-            dt = time.perf_counter() - t0
+            with sampling_backend(self.backend):
+                t0 = time.perf_counter()
+                action = self.policy.act(self.obs)
+                dt = time.perf_counter() - t0
             if record:
                 self.acts.append(dt)
                 if new_chunk:
@@ -100,7 +108,7 @@ class _ChunkTimer:
 
     def result(self, task: str, checkpoint: Path | None, stage: str | None, threads: int, warmup: int) -> dict[str, Any]:
         cfg = getattr(self.policy, "cfg", None)
-        out = {"policy": self.name, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
+        out = {"policy": self.name, "sampling": self.backend, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
                "stage": stage, "threads": threads, "warmup_chunks": warmup, "env_steps": self.steps,
                **_stats_ms(self.chunks), "per_step_ms": 1e3 * statistics.fmean(self.acts), "chunk_s": self.chunks,
                "parts": {k: _stats_ms(v) for k, v in self.parts.items()}}
@@ -112,10 +120,13 @@ class _ChunkTimer:
 
 def measure_chunk_latencies(policy_names: list[str], task: str, checkpoints: dict[str, Path] | None = None, *,
                             chunks: int = 50, warmup: int = 5, seed: int = 0, threads: int = 1,
-                            env_kwargs: dict | None = None, stage: str | None = None) -> dict[str, dict[str, Any]]:
+                            env_kwargs: dict | None = None, stage: str | None = None,
+                            backends: list[str] | None = None) -> dict[str, dict[str, Any]]:
     """:func:`measure_chunk_latency` for several policies at once, interleaved chunk by chunk
     (A, B, C, A, B, C, ...; each policy in its own env), so that drifts in machine load hit every
-    policy alike and their ratios are comparable. Returns ``{name: result}``."""
+    policy alike and their ratios are comparable. With several sampling ``backends`` (default:
+    frozen) every (policy, backend) pair gets its own env and joins the interleaving. Returns
+    ``{name: result}``, or ``{name@backend: result}`` with several backends."""
     if chunks < 1 or warmup < 0:
         raise ValueError("need chunks >= 1 and warmup >= 0")
     checkpoints = checkpoints or {}
@@ -124,8 +135,11 @@ def measure_chunk_latencies(policy_names: list[str], task: str, checkpoints: dic
     torch.set_num_threads(threads)
     timers: list[_ChunkTimer] = []
     try:
+        backends = list(backends or ["frozen"])
         for name in policy_names:
-            timers.append(_ChunkTimer(name, task, checkpoints.get(name), seed, kw, stage))
+            for backend in backends:
+                timers.append(_ChunkTimer(name, task, checkpoints.get(name), seed, kw, stage, backend,
+                                          latency_key(name, backend, backends)))
         with torch.inference_mode():
             for i in range(warmup + chunks):
                 for t in timers:
@@ -134,7 +148,7 @@ def measure_chunk_latencies(policy_names: list[str], task: str, checkpoints: dic
         for t in timers:
             t.env.close()
         torch.set_num_threads(old_threads)
-    return {t.name: t.result(task, checkpoints.get(t.name), stage, threads, warmup) for t in timers}
+    return {t.key: t.result(task, checkpoints.get(t.name), stage, threads, warmup) for t in timers}
 
 
 def measure_chunk_latency(policy_name: str, task: str, checkpoint: Path | None = None, *, chunks: int = 50,

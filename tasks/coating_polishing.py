@@ -179,9 +179,9 @@ class CoatingPolishingEnv(PolishingTaskEnv):
         cfg, dt, N = self.cfg, self.cfg.dt, self.num_envs
         grasped = self._grasping_vacuum(forces) if bool((forces["finger1_vacuum"] != 0).any()) else self._false
         holder_top = cfg["layout"]["holder_height"]
-        self._lifted = grasped & (self.vacuum.pose.p[:, 2] > holder_top + LIFT_MARGIN)
+        self._lifted = grasped & (self.pose_of(self.vacuum).p[:, 2] > holder_top + LIFT_MARGIN)
         vac_on = grasped & (a[:, I_VACUUM] > 0)
-        nozzle = self.to_local(self.vacuum.pose.p)
+        nozzle = self.to_local(self.pose_of(self.vacuum).p)
         nuv, nh = cabin_scene.surface_coords(nozzle, cfg["panel"]["radius"])
         vc = cfg["vacuum"]
         over = torch.zeros(N, dtype=torch.bool, device=self.device)
@@ -264,7 +264,7 @@ class CoatingPolishingEnv(PolishingTaskEnv):
 
     # ------------------------------------------------------------------ obs / info
     def _object_poses(self):
-        return dict(cabin_pose=self.cabin_link.pose.raw_pose, vacuum_pose=self.vacuum.pose.raw_pose)
+        return dict(cabin_pose=self.pose_of(self.cabin_link).raw_pose, vacuum_pose=self.pose_of(self.vacuum).raw_pose)
 
     def _task_info(self, info: dict) -> None:
         info["dust_fraction"] = self.dust_fraction()

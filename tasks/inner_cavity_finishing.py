@@ -198,7 +198,7 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         self.wall_now = hit.float()
         self.wall_steps = self.wall_steps + self.wall_now
         self.acc[:, ACC_WALL] += self.wall_now
-        bottom = self.section_body.pose.p[:, 2]
+        bottom = self.pose_of(self.section_body).p[:, 2]
         self._resting = torch.linalg.norm(forces["section_cradle"], dim=-1) >= st["rest_force"] * self._weight
         lifted = (bottom > lay["stand_height"] + st["lift_clearance"]) & ~self._resting
         self._released = (self.support_force < 1.0) & (wall < 0.5)
@@ -221,7 +221,7 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
 
     def transport_error(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Section pose against the fixture: centre offset (N,) m, yaw (N,) rad and tilt (N,) rad."""
-        cp, sp = self.cradle.pose, self.section_body.pose
+        cp, sp = self.pose_of(self.cradle), self.pose_of(self.section_body)
         Rc, Rs = quat_to_matrix(cp.q), quat_to_matrix(sp.q)
         rel_p = ((sp.p - cp.p).unsqueeze(1) @ Rc).squeeze(1)
         rel_R = Rc.transpose(1, 2) @ Rs
@@ -293,7 +293,7 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
 
     # ------------------------------------------------------------------ obs / info
     def _object_poses(self):
-        return dict(section_pose=self.section_body.pose.raw_pose, fixture_pose=self.cradle.pose.raw_pose)
+        return dict(section_pose=self.pose_of(self.section_body).raw_pose, fixture_pose=self.pose_of(self.cradle).raw_pose)
 
     def _task_info(self, info: dict) -> None:
         chamfer = self.regions["chamfer"]

@@ -198,6 +198,8 @@ class PolishingTaskEnv(BaseEnv):
         self._contacts = None
         self._sim_version = 0                      # bumped whenever the physics state changes
         self._frame_cache = None
+        self._step_poses: dict | None = None       # poses read after this step's physics (see pose_of)
+        self._arm_bases: list[torch.Tensor] | None = None
         self._mount_at_rest = False                # the mount drive target sent last is the rest (bias) target
         self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
         self._stab_idx = next(s.index for s in self.cfg.stages if s.kind == "stabilise")
@@ -215,6 +217,25 @@ class PolishingTaskEnv(BaseEnv):
         out = super().reset(seed=seed, options=options)
         self._init_refs()   # pose references valid right after reset (poses are fetched by now on GPU too)
         return out
+
+    def step(self, action):
+        """As ``BaseEnv.step``; the poses read between this step's physics and its return are read once."""
+        try:
+            return super().step(action)
+        finally:
+            self._step_poses = None
+
+    def pose_of(self, entity) -> Pose:
+        """``entity.pose`` (a link, actor or articulation), read once per control step after its
+        physics (the measurements, observation and evaluation of one step all see one physics state;
+        a batched pose read costs ~60 us on a CPU env) and read directly outside that window."""
+        cache = self._step_poses
+        if cache is None:
+            return entity.pose
+        pose = cache.get(id(entity))
+        if pose is None:
+            pose = cache[id(entity)] = entity.pose
+        return pose
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         rng = self._batched_episode_rng[env_idx]
@@ -311,7 +332,7 @@ class PolishingTaskEnv(BaseEnv):
     def workpiece_frame(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Workpiece rotation (N, 3, 3) and origin (N, 3) in world, cached until the physics state changes."""
         if self._frame_cache is None or self._frame_cache[0] != self._sim_version:
-            pose = self.workpiece_link.pose
+            pose = self.pose_of(self.workpiece_link)
             self._frame_cache = (self._sim_version, quat_to_matrix(pose.q), pose.p)
         return self._frame_cache[1], self._frame_cache[2]
 
@@ -336,7 +357,7 @@ class PolishingTaskEnv(BaseEnv):
 
     def disc_face(self) -> torch.Tensor:
         """World position (N, 3) of the (compressed) disc face centre."""
-        tcp = self.right.tcp_pose
+        tcp = self.pose_of(self.right.tcp)
         axis = quat_to_matrix(tcp.q)[:, :, 2]
         return tcp.p - axis * self.right.head_compression.unsqueeze(-1)
 
@@ -360,6 +381,7 @@ class PolishingTaskEnv(BaseEnv):
         self.last_action = a
         self.contacts.clear()
         super()._step_action(self._robot_actions(pos, rot, grip))
+        self._step_poses = {}     # the physics of this step is done: read each pose once until it returns
         self._after_control(a)
         return a
 
@@ -386,8 +408,10 @@ class PolishingTaskEnv(BaseEnv):
     def _robot_actions(self, pos, rot, grip) -> dict:
         out = {}
         quats = matrix_to_quat(rot)   # (N, 2, 4)
+        if self._arm_bases is None:   # arm roots are fixed and unrotated (layout.*_base): read once
+            self._arm_bases = [agent.robot.pose.p for agent in self.agent.agents_dict.values()]
         for i, (key, agent) in enumerate(self.agent.agents_dict.items()):
-            base = agent.robot.pose.p   # arm roots are fixed and unrotated (layout.*_base)
+            base = self._arm_bases[i]
             target = Pose.create_from_pq(pos[:, i] - base, quats[:, i])
             cmd = self.arm_ik[i].solve(target)
             if i == 0:
@@ -456,7 +480,7 @@ class PolishingTaskEnv(BaseEnv):
         spinning = rpm > SPINDLE_ON_RPM
         # left support on the pad
         self.support_force = torch.linalg.norm(self._support_vector(forces), dim=-1)
-        near_pad = torch.linalg.norm(self.to_local(self.left.tcp.pose.p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
+        near_pad = torch.linalg.norm(self.to_local(self.pose_of(self.left.tcp).p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
         holding = near_pad & (self.support_force > 1.0)
         self._set_press_mode(near_pad)
         # workpiece vibration amplitude (m) from the RMS of step-to-step mount displacement: a sinusoid
@@ -504,6 +528,8 @@ class PolishingTaskEnv(BaseEnv):
         """Hook: measure the task's own stage kinds and set their columns of ``activity`` (N, S) in place."""
 
     def _accumulate_polish(self, mine, polishing, engaged, edge, st, a):
+        if not bool(mine.any()):    # every term below is masked by ``mine``: nothing to add
+            return
         acc = self.acc
         e = engaged.float()
         acc[:, ACC_ENGAGED] += e
@@ -719,8 +745,8 @@ class PolishingTaskEnv(BaseEnv):
           It says where the disc has worked, not how rough the surface is.
         """
         obs = dict(
-            left_tcp_pose=self.left.tcp.pose.raw_pose,
-            right_tcp_pose=self.right.tcp_pose.raw_pose,
+            left_tcp_pose=self.pose_of(self.left.tcp).raw_pose,
+            right_tcp_pose=self.pose_of(self.right.tcp).raw_pose,
             force=self.force_meas.unsqueeze(1),
             tool_mode=torch.stack([self.controller.spindle_rpm / 1000.0,
                                    self.left.robot.get_qpos()[:, -2:].sum(1),

@@ -52,6 +52,8 @@ class StageTracker:
             raise ValueError(f"failure rules name unknown signals {unknown}; known: {', '.join(self.flag_names)}")
         self.dt = dt
         self.device = torch.device(device)
+        self._stage_ids = torch.arange(S, device=self.device).unsqueeze(0)   # (1, S)
+        self._rows = torch.arange(num_envs, device=self.device)                # (N,)
         self.time_limit = torch.tensor([s.time_limit for s in stages], device=self.device)
         self.transition_limit = torch.tensor([s.transition_limit for s in stages], device=self.device)
         self.is_holding = torch.tensor([s.kind == "stabilise" for s in stages], device=self.device)
@@ -113,27 +115,30 @@ class StageTracker:
         cur = self.stage.clamp(max=S - 1)
         onehot = self.current_onehot()
         own = (activity & onehot).any(dim=1) & live
-        idx = torch.arange(S, device=self.device).unsqueeze(0)
+        idx = self._stage_ids
         countable = activity & ~self.is_holding.unsqueeze(0) & ~onehot
         later = (countable & (idx > cur.unsqueeze(1))).any(dim=1) & live
         earlier_polish = (countable & (idx < cur.unsqueeze(1)) & self.is_polish.unsqueeze(0)).any(dim=1) & live
         other = later | earlier_polish
 
         # transition into the current stage (not for stage 0)
-        rows = torch.arange(len(cur), device=self.device)
+        rows = self._rows
         judging = live & (cur > 0) & ~self.trans_done[rows, cur]
-        ok = judging & own & ~other
-        bad_order = judging & ~own & other
-        late = judging & ~own & ~other & (self.since_prev_end > self.transition_limit[cur])
-        finished = ok | bad_order | late
-        self.trans_done[rows[finished], cur[finished]] = True
-        self.trans_success[rows[ok], cur[ok]] = True
-        self.trans_reason[rows[bad_order], cur[bad_order]] = 1
-        self.trans_reason[rows[late], cur[late]] = 2
+        if judging.any():     # (the masked writes below cost more than this check on one CPU env)
+            ok = judging & own & ~other
+            bad_order = judging & ~own & other
+            late = judging & ~own & ~other & (self.since_prev_end > self.transition_limit[cur])
+            finished = ok | bad_order | late
+            self.trans_done[rows[finished], cur[finished]] = True
+            self.trans_success[rows[ok], cur[ok]] = True
+            self.trans_reason[rows[bad_order], cur[bad_order]] = 1
+            self.trans_reason[rows[late], cur[late]] = 2
 
         self.started[rows[own], cur[own]] = True
         started = self.started[rows, cur]
-        self.ooo[rows[earlier_polish & started], cur[earlier_polish & started]] = True
+        ooo = earlier_polish & started
+        if ooo.any():
+            self.ooo[rows[ooo], cur[ooo]] = True
 
         ended = live & (complete | (later & started) | (self.t_in_stage > self.time_limit[cur]))
         if ended.any():

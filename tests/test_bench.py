@@ -1,9 +1,11 @@
 """The policy side of ``python -m srdp_bench.bench``: where latency is measured and how it is compared."""
 
+from pathlib import Path
+
 import pytest
 
 from _tiny_training import env_sized_checkpoint
-from srdp_bench.bench import BenchConfig, latency_ratios, latency_stage
+from srdp_bench.bench import BenchConfig, latency_ratios, latency_stage, main, policy_checkpoints
 from srdp_bench.policy_bench import measure_chunk_latency, measure_train_throughput
 
 
@@ -29,6 +31,22 @@ def test_latency_ratios_are_against_dp_measured_in_the_same_run():
     rec = {name: {"chunk_latency": {"p50_ms": ms}} for name, ms in (("dp", 20.0), ("srdp", 24.0), ("hil", 18.0))}
     assert latency_ratios(rec) == {"srdp": pytest.approx(1.2), "hil": pytest.approx(0.9)}
     assert latency_ratios({"srdp": rec["srdp"]}) == {}
+    both = {f"{n}@{b}": {"chunk_latency": {"p50_ms": ms * (2 if b == "eager" else 1)}}
+            for n, ms in (("dp", 10.0), ("srdp", 12.0)) for b in ("frozen", "eager")}
+    assert latency_ratios(both) == {"srdp@frozen": pytest.approx(1.2), "srdp@eager": pytest.approx(1.2)}
+
+
+def test_checkpoints_are_given_per_policy_and_bad_ones_are_named(capsys):
+    assert policy_checkpoints(BenchConfig(policy=("dp",), checkpoint=("a.pt",))) == {"dp": Path("a.pt")}
+    cfg = BenchConfig(policy=("dp", "srdp"), checkpoint=("dp=a.pt", "srdp=b.pt"))
+    assert policy_checkpoints(cfg) == {"dp": Path("a.pt"), "srdp": Path("b.pt")}
+    assert policy_checkpoints(BenchConfig(policy=("dp", "srdp"), checkpoint=("srdp=b.pt",))) == {"srdp": Path("b.pt")}
+    for args, msg in ((["--policy", "dp", "srdp", "--checkpoint", "a.pt"], "NAME=PATH"),
+                      (["--policy", "dp", "--checkpoint", "hil=a.pt", "dp=b.pt"], "'hil' is not one of --policy"),
+                      (["--checkpoint", "a.pt"], "--checkpoint needs --policy"),
+                      (["--policy", "dp", "--sampling", "jit"], "--sampling jit: valid backends are frozen, eager")):
+        assert main(args) == 2
+        assert msg in capsys.readouterr().err
 
 
 def test_chunk_latency_runs_in_the_requested_stage_and_rejects_unknown_ones(checkpoints):
@@ -49,6 +67,10 @@ def test_several_policies_are_timed_interleaved_in_their_own_envs(monkeypatch, c
     out = pb.measure_chunk_latencies(["dp", "acp"], "coating", checkpoints, chunks=2, warmup=1)
     assert order == ["dp", "acp"] * 3
     assert {k: v["n"] for k, v in out.items()} == {"dp": 2, "acp": 2}
+    order.clear()
+    out = pb.measure_chunk_latencies(["dp"], "coating", checkpoints, chunks=1, warmup=0, backends=["frozen", "eager"])
+    assert order == ["dp", "dp"] and {k: v["sampling"] for k, v in out.items()} == {"dp@frozen": "frozen",
+                                                                                    "dp@eager": "eager"}
 
 
 def test_training_throughput_runs_for_acp_on_synthetic_demos_of_the_tasks_sizes(tmp_path):

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .encoder import OBS_ENCODERS, build_obs_encoder
+from .frozen import FrozenModule, sampling_backend
 from .sampler import StepHook, denoise
 from .scheduler import BETA_SCHEDULES, NoiseScheduler
 from .unet import ConditionalUnet1D
@@ -118,6 +119,7 @@ class DiffusionModel(nn.Module):
         self.denoiser = ConditionalUnet1D(self.action_dim, self.obs_encoder.out_dim, self.extra_cond_dim,
                                           cfg.down_dims, cfg.kernel_size, cfg.n_groups, cfg.step_embed_dim)
         self.scheduler = cfg.make_scheduler()
+        self.frozen_denoiser = FrozenModule(self.denoiser)
 
     def encode(self, obs) -> torch.Tensor:
         return self.obs_encoder(obs)
@@ -140,14 +142,30 @@ class DiffusionModel(nn.Module):
     def sample(self, obs, extra_cond: torch.Tensor | None = None, *, noise: torch.Tensor | None = None,
                generator: torch.Generator | None = None, num_inference_steps: int | None = None,
                method: str | None = None, eta: float | None = None, guide: StepHook | None = None,
-               project: StepHook | None = None, k_c: int = -1, batch_size: int | None = None) -> torch.Tensor:
-        """Normalised action chunk ``(B, Tp, A)`` (see :func:`denoise` for the hooks)."""
+               project: StepHook | None = None, k_c: int = -1, batch_size: int | None = None,
+               backend: str | None = None) -> torch.Tensor:
+        """Normalised action chunk ``(B, Tp, A)`` (see :func:`denoise` for the hooks).
+
+        ``backend``: ``frozen`` runs the denoiser as a frozen TorchScript graph (bit-identical to eager,
+        several times less overhead per call on a CPU; :mod:`.frozen`), ``eager`` as the module;
+        ``None``: the ``SRDP_BENCH_SAMPLING`` environment variable's choice, else ``frozen``.
+        """
+        if backend is not None:
+            with sampling_backend(backend):
+                return self.sample(obs, extra_cond, noise=noise, generator=generator,
+                                   num_inference_steps=num_inference_steps, method=method, eta=eta, guide=guide,
+                                   project=project, k_c=k_c, batch_size=batch_size)
         cond = self.encode(obs)
         b = batch_size or cond.shape[0]
         shape = (b, self.cfg.pred_horizon, self.action_dim)
+        net = None
 
         def eps_fn(x: torch.Tensor, k: int) -> torch.Tensor:
-            return self.denoiser(x, torch.full((x.shape[0],), k, device=x.device, dtype=torch.long), cond, extra_cond)
+            nonlocal net
+            kt = torch.full((x.shape[0],), k, device=x.device, dtype=torch.long)
+            if net is None:
+                net = self.frozen_denoiser.runner(x, kt, cond, extra_cond)
+            return net(x, kt, cond, extra_cond)
 
         return denoise(eps_fn, self.scheduler, shape, noise=noise, generator=generator,
                        num_inference_steps=num_inference_steps or self.cfg.num_inference_steps,
