@@ -286,7 +286,8 @@ class HILTrainer(MethodTrainer):
 
     def dataset(self, cfg: HILTrainConfig) -> DemoDataset:
         ds = DemoDataset(cfg.demo_paths, cfg.model.obs_horizon, cfg.model.pred_horizon,
-                         label_history=cfg.stage_history + 1, max_trajectories=cfg.max_trajectories)
+                         label_history=cfg.stage_history + 1, max_trajectories=cfg.max_trajectories,
+                         stages=cfg.stage_indices())
         S = task_num_stages(cfg.task)
         if not bool((ds.stage >= 0).any()):
             raise ValueError("HIL needs stage labels; the demo files have none")

@@ -336,7 +336,8 @@ class SRDPTrainer(MethodTrainer):
 
     def dataset(self, cfg: SRDPTrainConfig) -> DemoDataset:
         ds = DemoDataset(cfg.demo_paths, cfg.model.obs_horizon, cfg.model.pred_horizon,
-                         label_history=cfg.stage_history + 1, max_trajectories=cfg.max_trajectories)
+                         label_history=cfg.stage_history + 1, max_trajectories=cfg.max_trajectories,
+                         stages=cfg.stage_indices())
         # the tracker reports stage == S ("workflow done") on a demo's final observation only; that
         # observation belongs to the last stage as far as a policy is concerned
         ds.stage.clamp_(max=task_num_stages(cfg.task) - 1)

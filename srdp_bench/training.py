@@ -116,6 +116,9 @@ class TrainConfig:
     """normalised observations are clamped to +- this"""
     max_trajectories: int = 0
     """use only the first N trajectories (0: all)"""
+    stages: tuple[str, ...] = ()
+    """train on the windows whose current stage is one of these (stage names; default: every stage),
+    e.g. a specialist for one polishing stage"""
     seed: int = 0
     num_threads: int = 2
     """torch intra-op threads"""
@@ -165,6 +168,12 @@ class TrainConfig:
             raise ValueError(f"--adam-betas must lie in [0, 1), got {self.adam_betas}")
         if not 0 <= self.ema_max_decay < 1 or self.ema_power <= 0:
             raise ValueError("need 0 <= --ema-max-decay < 1 and --ema-power > 0")
+        if self.stages:
+            from srdp_bench.tasks.task_config import load_task_config
+            names = [st.name for st in load_task_config(self.task).stages]
+            bad = [n for n in self.stages if n not in names]
+            if bad:
+                raise ValueError(f"--stages {' '.join(bad)}: not a stage of task {self.task!r}; valid: {', '.join(names)}")
         if self.ship_dtype not in SHIP_DTYPES:
             raise ValueError(f"--ship-dtype must be one of {', '.join(SHIP_DTYPES)}, got {self.ship_dtype!r}")
         if self.position_targets not in POSITION_TARGETS:
@@ -214,6 +223,14 @@ class TrainConfig:
             kw[k] = v
         return cls(**kw)
 
+    def stage_indices(self) -> list[int] | None:
+        """The indices of ``stages`` in the task's stage order (None: every stage)."""
+        if not self.stages:
+            return None
+        from srdp_bench.tasks.task_config import load_task_config
+        names = [st.name for st in load_task_config(self.task).stages]
+        return [names.index(n) for n in self.stages]
+
     def to_dict(self) -> dict[str, Any]:
         d = {}
         for f in dataclasses.fields(self):
@@ -238,7 +255,7 @@ class MethodTrainer:
 
     def dataset(self, cfg: TrainConfig) -> DemoDataset:
         return DemoDataset(cfg.demo_paths, cfg.model.obs_horizon, cfg.model.pred_horizon,
-                           max_trajectories=cfg.max_trajectories)
+                           max_trajectories=cfg.max_trajectories, stages=cfg.stage_indices())
 
     def relative_targets(self, cfg: TrainConfig) -> dict[int, str]:
         """Model-side action index where each position-target triplet starts -> the arm whose TCP it
@@ -410,8 +427,8 @@ def _config_diff(a: dict, b: dict, skip=RESUME_FREE_FIELDS, added: dict | None =
 
 def _scalar_defaults(cfg) -> dict:
     """name -> default of ``cfg``'s scalar dataclass fields (what a run saved before a field existed had)."""
-    return {f.name: f.default for f in dataclasses.fields(cfg)
-            if isinstance(f.default, (int, float, str, bool)) or f.default is None}
+    return {f.name: list(f.default) if isinstance(f.default, tuple) else f.default for f in dataclasses.fields(cfg)
+            if isinstance(f.default, (int, float, str, bool, tuple)) or f.default is None}
 
 
 # ---------------------------------------------------------------------- the run

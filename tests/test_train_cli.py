@@ -121,11 +121,28 @@ def test_a_run_saved_before_an_option_existed_resumes_with_its_default(demos, tm
     assert main(args(demos, run, "--steps", "6", "--stop-after", "3")) == 0
     payload = torch.load(run / "last.pt", weights_only=True)
     del payload["meta"]["train_config"]["compand_mm"]
+    del payload["meta"]["train_config"]["stages"]          # a tuple option: its default is () too
     torch.save(payload, run / "last.pt")
     assert _config_diff({"lr": 1e-3}, {"lr": 1e-3, "compand_mm": 5.0}, added={"compand_mm": 0.0}) == [
         "compand_mm: 0.0 -> 5.0"]
     assert main(args(demos, run, "--steps", "6", "--resume")) == 0
     assert _weights(run / "last.pt")[2] == 6
+
+
+def test_stages_train_a_specialist_on_those_windows_only(demos, tmp_path, capsys):
+    from srdp_bench.training import Run, TrainConfig
+
+    cfg = TrainConfig(policy="dp", task="coating", demos=(demos,), out=tmp_path / "s", num_threads=1,
+                      position_targets="world", stages=("square_hole_polishing",))
+    assert cfg.stage_indices() == [1]
+    run = Run(cfg, log=lambda *_: None)
+    full = Run(TrainConfig(policy="dp", task="coating", demos=(demos,), out=tmp_path / "f", num_threads=1,
+                           position_targets="world"), log=lambda *_: None)
+    stages = run.ds.get_batch(torch.arange(len(run.ds)))["stage"][:, -1]
+    assert 0 < len(run.ds) < len(full.ds) and bool((stages == 1).all())
+    assert main(args(demos, tmp_path / "x", "--stages", "buffing")) == 2
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert "--stages buffing: not a stage of task 'coating'; valid: auxiliary_stabilisation, square_hole_polishing" in err
 
 
 @pytest.mark.parametrize("bad", [["--steps", "0"], ["--task", "nosuch"], ["--policy", "nosuch"],
