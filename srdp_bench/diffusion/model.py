@@ -147,7 +147,7 @@ class DiffusionModel(nn.Module):
         """Normalised action chunk ``(B, Tp, A)`` (see :func:`denoise` for the hooks).
 
         ``backend``: ``frozen`` runs the denoiser as a frozen TorchScript graph (bit-identical to eager,
-        several times less overhead per call on a CPU; :mod:`.frozen`), ``eager`` as the module;
+        about half the time per call at batch one on a CPU; :mod:`.frozen`), ``eager`` as the module;
         ``None``: the ``SRDP_BENCH_SAMPLING`` environment variable's choice, else ``frozen``.
         """
         if backend is not None:
