@@ -404,9 +404,8 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             print(f"policy {name}: training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
             thr = measure_train_throughput(name, cfg.task, checkpoints.get(name), steps=cfg.train_steps,
                                            warmup=cfg.train_warmup, threads=cfg.train_threads)
-            for backend in backends:
-                record["policies"][latency_key(name, backend, backends)] = {
-                    "chunk_latency": lats[latency_key(name, backend, backends)], "train_throughput": thr}
+            for key in (latency_key(name, backend, backends) for backend in backends):
+                record["policies"][key] = {"chunk_latency": lats[key], "train_throughput": thr}
 
     # ---- table ----
     if "step" in record:
@@ -445,7 +444,7 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
                 print(line)
         for name, r in record["policies"].items():
             lat = r["chunk_latency"]
-            if lat["policy"] == "dp" and lat.get("sampling", "frozen") == "frozen" and lat["threads"] == 1:
+            if lat["policy"] == "dp" and lat["sampling"] == "frozen" and lat["threads"] == 1:
                 print(f"chunk latency {name} p50: {lat['p50_ms']:.1f} ms (budget {CHUNK_BUDGET_MS:.0f} ms) "
                       f"{_verdict(lat['p50_ms'] <= CHUNK_BUDGET_MS)}")
         ratios = latency_ratios(record["policies"])

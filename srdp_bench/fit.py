@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 import tyro
 
+from srdp_bench.evaluation.metrics import quantile
 from srdp_bench.tasks.process_controller import I_GRIP, I_SPINDLE, I_VACUUM, SL_P_LEFT, SL_P_RIGHT
 
 ARMS = {"left": SL_P_LEFT, "right": SL_P_RIGHT}
@@ -49,10 +50,6 @@ class FitConfig:
     batch: int = 50
     """windows predicted together"""
     seed: int = 0
-
-
-def _quantile(xs: list[float], q: float) -> float:
-    return statistics.quantiles(xs, n=100, method="inclusive")[int(q) - 1] if len(xs) > 1 else xs[0]
 
 
 def load_policy(path: Path):
@@ -108,7 +105,7 @@ def measure_fit(cfg: FitConfig) -> dict:
            "spindle_on": cfg.spindle_on}
     for key, xs in per.items():
         if key.endswith("_mm"):
-            out[key] = {"p50": _quantile(xs, 50), "p90": _quantile(xs, 90)}
+            out[key] = {"p50": quantile(xs, 0.5), "p90": quantile(xs, 0.9)}
         else:
             out[key] = statistics.fmean(xs)
     return out

@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from srdp_bench.diffusion.frozen import sampling_backend
+from srdp_bench.evaluation.metrics import quantile
 
 
 def latency_key(name: str, backend: str, backends: list[str]) -> str:
@@ -34,15 +35,8 @@ def latency_key(name: str, backend: str, backends: list[str]) -> str:
     return name if len(backends) == 1 else f"{name}@{backend}"
 
 
-def _quantile(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    pos = (len(s) - 1) * q
-    lo, hi = int(pos), min(int(pos) + 1, len(s) - 1)
-    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
-
-
 def _stats_ms(xs: list[float]) -> dict[str, float]:
-    return {"p50_ms": 1e3 * _quantile(xs, 0.5), "p95_ms": 1e3 * _quantile(xs, 0.95),
+    return {"p50_ms": 1e3 * quantile(xs, 0.5), "p95_ms": 1e3 * quantile(xs, 0.95),
             "mean_ms": 1e3 * statistics.fmean(xs), "max_ms": 1e3 * max(xs), "n": len(xs)}
 
 
@@ -209,5 +203,5 @@ def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | Non
             tmp.cleanup()
     return {"policy": policy_name, "task": task, "threads": threads, "batch_size": cfg.batch_size,
             "steps": steps, "warmup_steps": warmup, "samples_per_s": steps * cfg.batch_size / wall,
-            "step_p50_ms": 1e3 * _quantile(per, 0.5), "num_parameters": sum(p.numel() for p in run.model.parameters()),
+            "step_p50_ms": 1e3 * quantile(per, 0.5), "num_parameters": sum(p.numel() for p in run.model.parameters()),
             "data": "demos" if tmp is None else "synthetic", "config_from": str(ck) if stored else "defaults"}

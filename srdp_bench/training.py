@@ -169,8 +169,7 @@ class TrainConfig:
         if not 0 <= self.ema_max_decay < 1 or self.ema_power <= 0:
             raise ValueError("need 0 <= --ema-max-decay < 1 and --ema-power > 0")
         if self.stages:
-            from srdp_bench.tasks.task_config import load_task_config
-            names = [st.name for st in load_task_config(self.task).stages]
+            names = self._task_stage_names()
             bad = [n for n in self.stages if n not in names]
             if bad:
                 raise ValueError(f"--stages {' '.join(bad)}: not a stage of task {self.task!r}; valid: {', '.join(names)}")
@@ -227,9 +226,12 @@ class TrainConfig:
         """The indices of ``stages`` in the task's stage order (None: every stage)."""
         if not self.stages:
             return None
-        from srdp_bench.tasks.task_config import load_task_config
-        names = [st.name for st in load_task_config(self.task).stages]
+        names = self._task_stage_names()
         return [names.index(n) for n in self.stages]
+
+    def _task_stage_names(self) -> list[str]:
+        from srdp_bench.tasks.task_config import load_task_config
+        return [st.name for st in load_task_config(self.task).stages]
 
     def to_dict(self) -> dict[str, Any]:
         d = {}

@@ -150,7 +150,8 @@ def _pool(stats: list[dict]) -> dict:
             "min": _round(min(s["min"] for s in stats)), "max": _round(max(s["max"] for s in stats))}
 
 
-def _quantile(xs: list[float], q: float) -> float:
+def quantile(xs: list[float], q: float) -> float:
+    """The ``q`` quantile (0..1) of ``xs``, linear between order statistics."""
     xs = sorted(xs)
     pos = q * (len(xs) - 1)
     lo = math.floor(pos)
@@ -165,8 +166,8 @@ def _dist(xs: list[float]) -> dict:
     m = sum(xs) / len(xs)
     sd = math.sqrt(sum((x - m) ** 2 for x in xs) / len(xs))
     return {"n": len(xs), "mean": _round(m), "std": _round(sd), "min": _round(min(xs)),
-            "p05": _round(_quantile(xs, 0.05)), "p50": _round(_quantile(xs, 0.5)),
-            "p95": _round(_quantile(xs, 0.95)), "max": _round(max(xs))}
+            "p05": _round(quantile(xs, 0.05)), "p50": _round(quantile(xs, 0.5)),
+            "p95": _round(quantile(xs, 0.95)), "max": _round(max(xs))}
 
 
 def _single(rows: list[dict], key: str, given):
