@@ -201,7 +201,8 @@ class PolishingTaskEnv(BaseEnv):
         self._step_poses: dict | None = None       # poses read after this step's physics (see pose_of)
         self._arm_bases: list[torch.Tensor] | None = None
         self._mount_at_rest = False                # the mount drive target sent last is the rest (bias) target
-        self._vib_gain = math.sin(math.pi * self.cfg["mount"]["excite_freq"] * self.cfg.dt)
+        self._vib_lockin = self._lockin_rows(self.cfg["mount"]["vibration_window"], self.cfg["mount"]["excite_freq"],
+                                             self.cfg.dt).to(d)
         self._stab_idx = next(s.index for s in self.cfg.stages if s.kind == "stabilise")
         self._false = torch.zeros(N, dtype=torch.bool, device=d)
 
@@ -444,6 +445,23 @@ class PolishingTaskEnv(BaseEnv):
             self._contacts = ContactMeter(self.scene, self._contact_pairs(), self.device)
         return self._contacts
 
+    @staticmethod
+    def _lockin_rows(window: int, freq_hz: float, dt: float) -> torch.Tensor:
+        """(window, 2) matrix taking a window of mount displacement samples (m, oldest first, one per
+        control step ``dt`` s) to the least-squares sine and cosine amplitudes at ``freq_hz`` of the
+        fit ``z = a + b k + c sin(w k dt) + d cos(w k dt)``; the vibration amplitude is ``|(c, d)|``.
+
+        This is what a vibration monitor tuned to the excitation does (a band-pass or tracking filter
+        on an accelerometer at the mount): a steady sinusoid of amplitude A reads A exactly, and the
+        offset and drift terms absorb the slow sag and most of a one-step shift of it (a 1 mm step
+        inside the 20-step window reads 0.04-0.12 mm depending on where it falls; the
+        step-difference RMS this replaces read 0.21 mm wherever it fell).
+        """
+        k = torch.arange(window, dtype=torch.float64)
+        ph = 2 * math.pi * freq_hz * dt * k
+        X = torch.stack([torch.ones_like(k), k / window, torch.sin(ph), torch.cos(ph)], dim=1)
+        return torch.linalg.pinv(X)[2:4].T.to(torch.float32)
+
     def _contact_pairs(self) -> dict[str, tuple]:
         """Hook: name -> (body, body) pairs to measure: the disc on the worked surfaces named ``head*``
         (their sum is the polishing contact) and the left arm on the workpiece named ``support_*``."""
@@ -483,13 +501,12 @@ class PolishingTaskEnv(BaseEnv):
         near_pad = torch.linalg.norm(self.to_local(self.pose_of(self.left.tcp).p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
         holding = near_pad & (self.support_force > 1.0)
         self._set_press_mode(near_pad)
-        # workpiece vibration amplitude (m) from the RMS of step-to-step mount displacement: a sinusoid
-        # A sin(w t) sampled every dt has step differences of RMS sqrt(2) A sin(w dt / 2); slow
-        # quasi-static sag under the pressing forces barely contributes.
+        # workpiece vibration amplitude (m) at the excitation frequency over the last window of mount
+        # displacement (see _lockin_rows): the mount's sag stepping when the disc touches down or the
+        # press force changes is a shift of its rest point, not vibration, and stays out of it
         z = self.mount.get_qpos()[:, 0]
         self.vib_hist = torch.cat([self.vib_hist[:, 1:], z.unsqueeze(1)], dim=1)
-        rms = self.vib_hist.diff(dim=1).pow(2).mean(1).sqrt()
-        self.vibration = rms / (math.sqrt(2) * self._vib_gain)
+        self.vibration = torch.linalg.norm(self.vib_hist @ self._vib_lockin, dim=-1)
         # --- process on each region
         activity = torch.zeros(N, len(self.cfg.stages), dtype=torch.bool, device=d)
         activity[:, self._stab_idx] = holding

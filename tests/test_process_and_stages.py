@@ -95,3 +95,26 @@ def test_tracker_times_out_a_never_started_stage_as_stage_switching_failure():
         tr.step(none, torch.tensor([False]), lambda s, m: (torch.zeros_like(m), {}, {}))
     assert int(tr.stage[0]) == 1 and not bool(tr.success[0, 0])
     assert int(tr.category[0, 0]) == CATEGORY_CODES["STF"]
+
+
+def test_vibration_reads_the_oscillation_at_the_excitation_not_a_shift_of_the_sag():
+    from srdp_bench.tasks.polishing_env import PolishingTaskEnv
+
+    cfg = load_task_config("inner")
+    window, f, dt = cfg["mount"]["vibration_window"], cfg["mount"]["excite_freq"], cfg.dt
+    rows = PolishingTaskEnv._lockin_rows(window, f, dt)
+    t = torch.arange(window) * dt
+    amplitude = lambda z: float(torch.linalg.norm(z.unsqueeze(0) @ rows))
+    # a steady 0.4 mm oscillation on a 6 mm sag, any phase: read as 0.4 mm
+    for phase in (0.0, 1.0, 2.5):
+        z = -0.006 + 0.0004 * torch.sin(2 * math.pi * f * t + phase)
+        assert abs(amplitude(z) - 0.0004) < 1e-6
+    # the disc touching down: the sag steps by 3 mm somewhere in the window, at most an eighth of
+    # it reads as vibration (the step-difference RMS read 0.21 of it wherever it fell)
+    for at in range(1, window):
+        z = torch.full((window,), -0.006)
+        z[at:] -= 0.003
+        assert amplitude(z) < 0.125 * 0.003, at
+    # the same step on top of the oscillation still reads close to the oscillation
+    z = -0.006 + 0.0004 * torch.sin(2 * math.pi * f * t) - 0.003 * (t >= 0.5)
+    assert abs(amplitude(z) - 0.0004) < 0.0003
