@@ -59,6 +59,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
+from srdp_bench.comparison_time import project_comparison, render_measured, render_projection  # noqa: E402
 from srdp_bench.diffusion.frozen import SAMPLING_BACKENDS  # noqa: E402
 
 #: task name (``--task``) -> gymnasium env id. The one place that names the tasks.
@@ -121,6 +122,12 @@ class BenchConfig:
     """torch threads for the training-throughput figure"""
     skip_step: bool = False
     """do not time the env control step"""
+    comparison_workers: int = 2
+    """workers the projected full comparison (with --policy) runs on"""
+    comparison_protocol: str = "paper"
+    """protocol (in the shipped protocol file) whose planned episodes the projection counts"""
+    comparison_run: Path | None = None
+    """an srdp-eval output directory (e.g. of --compare): print the wall-clock it logged"""
 
 
 LATENCY_BUDGET_RATIO = 1.15   # a constrained policy's chunk latency / DP's, p50 in the same run
@@ -452,11 +459,34 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
             print(f"chunk latency {name} / dp (p50, same run): {ratio:.2f}x (budget {LATENCY_BUDGET_RATIO:.2f}x) "
                   f"{_verdict(ratio <= LATENCY_BUDGET_RATIO)}")
         record["latency_ratio_vs_dp"] = ratios
+    if "policies" in record and "step" in record:
+        proj = comparison_projection(cfg, record)
+        record["comparison_projection"] = proj
+        print()
+        print(render_projection(proj, cfg.task, cfg.comparison_protocol))
+    if cfg.comparison_run is not None:
+        print()
+        print(render_measured(cfg.comparison_run))
     if cfg.json is not None:
         cfg.json.parent.mkdir(parents=True, exist_ok=True)
         cfg.json.write_text(_json.dumps(record, indent=1) + "\n")
         print(f"\nwrote {cfg.json}")
     return record
+
+
+def comparison_projection(cfg: BenchConfig, record: dict[str, Any]) -> dict:
+    """The full comparison's projected wall time on ``cfg.task`` from the timings in ``record``."""
+    from srdp_bench.evaluation.protocol import load_protocol
+    from srdp_bench.tasks.task_config import load_task_config
+
+    proto = load_protocol(cfg.comparison_protocol)
+    cap = proto.task(cfg.task).max_episode_steps or int(load_task_config(cfg.task).max_episode_steps)
+    eps = record.get("expert", {}).get("episodes", [])
+    low = statistics.fmean(e["steps"] for e in eps) if eps else None
+    per_step = {name: r["chunk_latency"]["per_step_ms"] for name, r in record["policies"].items()}
+    return project_comparison(record["step"]["ours"]["median_s"] * 1e3, per_step,
+                              episodes=len(proto.episodes(cfg.task)), steps_low=low, steps_cap=cap,
+                              workers=cfg.comparison_workers)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -469,6 +499,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("need --chunks >= 1, --chunk-warmup >= 0, --train-steps >= 1, --train-warmup >= 0, "
                              "--train-threads >= 1")
         policy_checkpoints(cfg)
+        if cfg.comparison_workers < 1:
+            raise ValueError("need --comparison-workers >= 1")
+        if cfg.comparison_run is not None and not cfg.comparison_run.is_dir():
+            raise ValueError(f"--comparison-run {cfg.comparison_run}: no such directory")
+        if cfg.policy:
+            from srdp_bench.evaluation.protocol import ProtocolError, load_protocol
+
+            try:
+                load_protocol(cfg.comparison_protocol).task(cfg.task)
+            except (ProtocolError, KeyError) as exc:
+                raise ValueError(f"--comparison-protocol {cfg.comparison_protocol}: {exc}") from None
         bad = [b for b in cfg.sampling if b not in SAMPLING_BACKENDS]
         if bad or not cfg.sampling:
             raise ValueError(f"--sampling {' '.join(bad)}: valid backends are {', '.join(SAMPLING_BACKENDS)}")

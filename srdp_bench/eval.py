@@ -28,6 +28,7 @@ import functools
 import importlib
 import json
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -384,6 +385,12 @@ def run_main(cfg: EvalConfig) -> int:
                 if p not in known:
                     raise UsageError(str(UnknownPolicyError(f"unknown policy {p!r}; valid: {', '.join(known)}")))
 
+    if cfg.overwrite and not shard and all(Path(sp.run_dir) != root for p in policies for sp in specs[p]):
+        from srdp_bench.evaluation.wall_clock import set_aside
+
+        set_aside(root)     # a run directory of its own (one policy, one task) is moved aside whole
+    started, t0 = time.time(), time.perf_counter()
+    to_run = sum(len(S.todo(sp, resume=resume, shard=shard, retry_errors=retry)) for p in policies for sp in specs[p])
     if cfg.executor == "ray":
         _run_on_ray(cfg, specs, resume=resume, retry=retry)
     for p in policies if cfg.executor == "local" else ():      # this process, or --workers shard processes
@@ -432,6 +439,13 @@ def run_main(cfg: EvalConfig) -> int:
         finally:
             for _, env, _ in built:
                 env.close()
+    if to_run and not shard:
+        from srdp_bench.evaluation.wall_clock import record_invocation
+
+        took = record_invocation(root, started=started, elapsed_s=time.perf_counter() - t0, episodes=to_run,
+                                 workers=cfg.workers, executor=cfg.executor, policies=policies, tasks=tasks)
+        _say(f"ran {to_run} episode(s) in {took['elapsed_s'] / 60:.1f} min of wall-clock on {cfg.workers} "
+             f"worker(s) (logged in {root / 'wall_clock.json'})")
     if shard:
         for p in policies:
             for sp in specs[p]:

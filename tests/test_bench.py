@@ -78,3 +78,22 @@ def test_training_throughput_runs_for_acp_on_synthetic_demos_of_the_tasks_sizes(
     out = measure_train_throughput("acp", "coating", tmp_path / "no-checkpoint.pt", demos=tmp_path / "none.h5",
                                       steps=1, warmup=0, threads=1, batch_size=4)
     assert out["data"] == "synthetic" and out["samples_per_s"] > 0 and out["config_from"] == "defaults"
+
+
+def test_full_comparison_projection_spans_the_experts_length_to_the_episode_cap(tmp_path, capsys):
+    from srdp_bench.bench import main as bench_main
+    from srdp_bench.comparison_time import project_comparison, render_measured
+    from srdp_bench.evaluation.wall_clock import record_invocation
+
+    proj = project_comparison(6.0, {"dp": 4.0, "srdp": 5.0}, episodes=24, steps_low=900, steps_cap=1500, workers=2)
+    assert proj["policies"]["dp"]["low_s"] == 24 * 900 * 0.010 / 2
+    assert proj["policies"]["srdp"]["cap_s"] == 24 * 1500 * 0.011 / 2
+    assert proj["total_cap_s"] == proj["policies"]["dp"]["cap_s"] + proj["policies"]["srdp"]["cap_s"]
+    assert project_comparison(6.0, {"dp": 4.0}, episodes=24, steps_low=None, steps_cap=1500, workers=2)["total_low_s"] is None
+    record_invocation(tmp_path, started=0.0, elapsed_s=600.0, episodes=96, workers=2, executor="local",
+                      policies=["dp", "srdp"], tasks=["coating", "inner"])
+    record_invocation(tmp_path, started=0.0, elapsed_s=300.0, episodes=96, workers=2, executor="local",
+                      policies=["hil", "acp"], tasks=["coating", "inner"])
+    assert "192 episodes in 15.0 min of wall-clock over 2 invocation(s) on 2 worker(s)" in render_measured(tmp_path)
+    assert bench_main(["--comparison-run", str(tmp_path / "nowhere"), "--skip-step", "--skip-expert"]) == 2
+    assert "--comparison-run" in capsys.readouterr().err

@@ -240,6 +240,15 @@ def test_compare_and_ablation(proto, tmp_path):
     first = R.read_rows(d / "test-hold" / "episodes.jsonl")
     assert ev(proto, "--compare", "test-hold,test-hold2", "--out", str(d), "--quick", "--no-plots") == 0  # reads only
     assert R.read_rows(d / "test-hold" / "episodes.jsonl") == first
+    # the comparison's wall-clock: one entry for the invocation that ran the 4 episodes, none for the
+    # one that only read them; a fresh start (--overwrite) sets the log aside with the earlier run
+    from srdp_bench.evaluation.wall_clock import measured_total, read_invocations
+
+    (log,) = read_invocations(d)
+    assert log["episodes"] == 4 and log["policies"] == ["test-hold", "test-hold2"] and log["elapsed_s"] > 0
+    assert measured_total(d)["episodes"] == 4
+    assert ev(proto, "--compare", "test-hold,test-hold2", "--out", str(d), "--quick", "--no-plots", "--overwrite") == 0
+    assert len(read_invocations(d)) == 1 and list((d / "previous").glob("*/wall_clock.json"))
 
     a = tmp_path / "abl"
     assert ev(proto, "--ablation", "--compare", "test-hold,test-hold2", "--out", str(a), "--no-plots") == 0
