@@ -12,7 +12,8 @@ Outputs per run directory (one task x one policy; ``DIR`` for one task, ``DIR/<t
 ``--task all``, ``DIR/<policy>[/<task>]`` under ``--compare``/``--ablation``): ``episodes.jsonl``,
 ``run.json``, ``summary.json``, ``tables.md`` and PNG figures; comparisons add ``DIR/tables.md``,
 ``DIR/compare.json`` and comparison PNGs; ``--video N`` adds ``<run dir>/videos/*.mp4``
-(:mod:`srdp_bench.evaluation.video`). Exit status 2, with one line naming the flag or file and
+(:mod:`srdp_bench.evaluation.video`). Every invocation that runs episodes appends its wall-clock
+to ``DIR/wall_clock.json`` (:mod:`srdp_bench.evaluation.wall_clock`). Exit status 2, with one line naming the flag or file and
 the cause, for an unknown policy, task or protocol, bad flags (empty ``--seeds`` included), a
 missing, corrupt or directory checkpoint, an unusable ``--out`` (a file, under a file, not
 writable, or holding an earlier run without ``--resume``/``--overwrite``), a corrupt results file,
