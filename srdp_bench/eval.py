@@ -367,7 +367,7 @@ def run_main(cfg: EvalConfig) -> int:
             specs[p].append(S.RunSpec(policy=p, task=t, checkpoint=ckpts[t], protocol=proto, episodes=eps,
                                       run_dir=d, prompting=cfg.prompting,
                                       seeds_source="override" if seeds else "protocol"))
-    known = None
+    known, to_run = None, 0
     for p in policies:
         for sp in specs[p]:
             try:
@@ -381,6 +381,7 @@ def run_main(cfg: EvalConfig) -> int:
                 raise UsageError(str(exc)) from None
             except S.ResumeMismatch as exc:
                 raise UsageError(str(exc)) from None
+            to_run += len(missing)
             if missing:
                 known = known if known is not None else available_policies()
                 if p not in known:
@@ -391,7 +392,6 @@ def run_main(cfg: EvalConfig) -> int:
 
         set_aside(root)     # a run directory of its own (one policy, one task) is moved aside whole
     started, t0 = time.time(), time.perf_counter()
-    to_run = sum(len(S.todo(sp, resume=resume, shard=shard, retry_errors=retry)) for p in policies for sp in specs[p])
     if cfg.executor == "ray":
         _run_on_ray(cfg, specs, resume=resume, retry=retry)
     for p in policies if cfg.executor == "local" else ():      # this process, or --workers shard processes

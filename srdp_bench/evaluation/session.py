@@ -226,18 +226,25 @@ def todo(spec: RunSpec, *, resume: bool, shard: tuple[int, int] | None = None, r
             or (retry_errors > 0 and latest[e.key()].get("status") != "ok")]
 
 
-def move_aside(run_dir: Path) -> Path | None:
-    """Move everything in ``run_dir`` (but ``previous/``) to ``run_dir/previous/<UTC time>/``."""
+def previous_dir(run_dir: Path) -> Path:
+    """A new, empty ``run_dir/previous/<UTC time>[-i]/`` for an earlier run's files."""
     d = Path(run_dir)
-    items = [p for p in d.iterdir() if p.name != PREVIOUS] if d.is_dir() else []
-    if not items:
-        return None
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     dest, i = d / PREVIOUS / stamp, 1
     while dest.exists():
         i += 1
         dest = d / PREVIOUS / f"{stamp}-{i}"
     dest.mkdir(parents=True)
+    return dest
+
+
+def move_aside(run_dir: Path) -> Path | None:
+    """Move everything in ``run_dir`` (but ``previous/``) to ``run_dir/previous/<UTC time>/``."""
+    d = Path(run_dir)
+    items = [p for p in d.iterdir() if p.name != PREVIOUS] if d.is_dir() else []
+    if not items:
+        return None
+    dest = previous_dir(d)
     for p in items:
         os.rename(p, dest / p.name)
     return dest

@@ -11,10 +11,10 @@ from __future__ import annotations
 import json
 import os
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 from srdp_bench.evaluation.rows import write_text_atomic
+from srdp_bench.evaluation.session import previous_dir
 
 FILE_NAME = "wall_clock.json"
 
@@ -53,12 +53,7 @@ def set_aside(root: Path) -> Path | None:
     path = Path(root) / FILE_NAME
     if not path.exists():
         return None
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    dest, i = Path(root) / "previous" / stamp, 1
-    while (dest / FILE_NAME).exists():
-        i += 1
-        dest = Path(root) / "previous" / f"{stamp}-{i}"
-    dest.mkdir(parents=True, exist_ok=True)
+    dest = previous_dir(root)
     os.rename(path, dest / FILE_NAME)
     return dest
 
