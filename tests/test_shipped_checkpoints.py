@@ -80,3 +80,22 @@ def test_a_shipped_checkpoint_that_does_not_fit_the_env_is_refused_naming_the_mi
         msg = str(err)
         assert str(path) in msg and "\n" not in msg
         assert (f"{want[-1]}" in msg and "observations" in msg) or "codec version 1" in msg, msg
+
+
+def _main_job_policy() -> str:
+    """The policy `scripts/main.sh` (the README's main job) evaluates from the shipped checkpoints."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "scripts" / "main.sh").read_text()
+    found = re.findall(r"--policy\s+([\w-]+)", text)
+    assert found, "scripts/main.sh names no --policy"
+    return found[-1]
+
+
+@pytest.mark.parametrize("task", sorted(TASK_ENV_IDS))
+def test_the_main_job_policy_loads_its_shipped_checkpoint_on_every_task(task, task_envs):
+    """`bash scripts/main.sh` runs its policy on `--task all` from the shipped files: each must load."""
+    name = _main_job_policy()
+    policy = make_policy(name, task_envs[task], task)       # raises PolicyLoadError on a refused file
+    assert policy is not None
