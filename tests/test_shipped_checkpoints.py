@@ -87,10 +87,11 @@ def _main_job_policy() -> str:
     import re
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "scripts" / "main.sh").read_text()
-    found = re.findall(r"--policy\s+([\w-]+)", text)
-    assert found, "scripts/main.sh names no --policy"
-    return found[-1]
+    lines = (Path(__file__).resolve().parents[1] / "scripts" / "main.sh").read_text().splitlines()
+    found = [m.group(1) for line in lines if line.startswith("exec ")
+             for m in [re.search(r"--policy\s+([\w-]+)", line)] if m]
+    assert len(found) == 1, "scripts/main.sh should exec one command naming one --policy"
+    return found[0]
 
 
 @pytest.mark.parametrize("task", sorted(TASK_ENV_IDS))
