@@ -1,6 +1,9 @@
 """What ships in srdp_bench/data/checkpoints: one loadable checkpoint per learned method and task,
 all together inside the size budget, each recording the command-line config it was trained with."""
 
+import re
+from pathlib import Path
+
 import pytest
 
 import srdp_bench.diffusion.checkpoint as ck
@@ -12,6 +15,7 @@ from srdp_bench.policies import PolicyLoadError, make_policy
 from srdp_bench.tasks import TASK_ENV_IDS
 
 BUDGET_BYTES = 40 * 1000 * 1000
+MAIN_SH = Path(__file__).resolve().parents[1] / "scripts" / "main.sh"
 NO_CHECKPOINT = {"expert"}
 #: registered name -> the checkpoint it loads (the SRDP ablations share SRDP's)
 SHARED = {"srdp-no-stage": "srdp", "srdp-no-rough": "srdp", "srdp-no-feas": "srdp"}
@@ -84,12 +88,8 @@ def test_a_shipped_checkpoint_that_does_not_fit_the_env_is_refused_naming_the_mi
 
 def _main_job_policy() -> str:
     """The policy `scripts/main.sh` (the README's main job) evaluates from the shipped checkpoints."""
-    import re
-    from pathlib import Path
-
-    lines = (Path(__file__).resolve().parents[1] / "scripts" / "main.sh").read_text().splitlines()
-    found = [m.group(1) for line in lines if line.startswith("exec ")
-             for m in [re.search(r"--policy\s+([\w-]+)", line)] if m]
+    execs = [line for line in MAIN_SH.read_text().splitlines() if line.startswith("exec ")]
+    found = re.findall(r"--policy\s+([\w-]+)", "\n".join(execs))
     assert len(found) == 1, "scripts/main.sh should exec one command naming one --policy"
     return found[0]
 
