@@ -261,7 +261,7 @@ def test_compare_and_ablation(proto, tmp_path):
 
 def test_chamfer_and_compare_plots_from_rows(tmp_path):
     from srdp_bench.evaluation.metrics import summarize
-    from srdp_bench.evaluation.plots import chamfer_png, write_compare_plots
+    from srdp_bench.evaluation.plots import chamfer_png, write_compare_plots, write_run_plots
 
     def row(t, seed, widths, fails):
         return {"task": "inner", "policy": "p", "group": 0, "trial": t, "seed": seed, "status": "ok",
@@ -278,3 +278,13 @@ def test_chamfer_and_compare_plots_from_rows(tmp_path):
     assert {x.name for x in paths} == {"failure_types.png", "success_transition_inner.png", "chamfer_widths_inner.png"}
     for x in paths:
         assert_png(x)
+    # monitored process steps add the violation-rate figure, to the run's plots and the comparison's
+    for i, r in enumerate(rows):
+        r["process"] = {"b": {"steps": 100, "checked": ["force_band", "feed_rate"], "commanded": {}, "achieved": {},
+                              "violations": {"force_band": i, "feed_rate": 1, "any": i + 1}}}
+    s = summarize(rows)
+    assert s["violations"]["all"]["rates"]["force_band"]["k"] == 15
+    paths = write_compare_plots({"inner": {"p": s}}, {"inner": {"p": rows}}, ["p"], tmp_path / "v")
+    assert "violation_rates_inner.png" in {x.name for x in paths}
+    assert "violation_rates.png" in {x.name for x in write_run_plots(s, rows, tmp_path / "run")}
+    assert_png(tmp_path / "v" / "violation_rates_inner.png")

@@ -4,7 +4,9 @@ Run directory (one task x one policy): ``failure_types.png`` (stacked bar of fai
 like the paper's failure figure), ``success_transition.png`` (average and per-stage success and
 transition success, error bars = std over groups), ``roughness_points.png`` (final Ra per
 measurement point, mean ± std with the per-episode values, initial mean and the target band),
-``chamfer_widths.png`` (when the task has chamfers: width per location and its distribution).
+``chamfer_widths.png`` (when the task has chamfers: width per location and its distribution),
+``violation_rates.png`` (when steps were monitored: the share of monitored process steps whose executed
+(F, v, omega) broke each constraint).
 Comparison directory: the same figures with one bar/series per method, suffixed ``_<task>``
 (``failure_types.png`` has one panel per task).
 """
@@ -181,6 +183,43 @@ def chamfer_png(entries: list[tuple[str, dict, list[dict]]], path: Path, title: 
     return _save(fig, path)
 
 
+def violations_png(entries: list[tuple[str, dict]], path: Path, title: str = "") -> Path | None:
+    """Share of monitored steps breaking each constraint (all process stages), one bar per method.
+
+    ``entries = [(label, summary), ...]``; the rates are ``summary["violations"]["all"]`` (percent
+    on the y axis, the count of offending steps over each bar). None when no method has monitored steps.
+    """
+    from .runner import VIOLATIONS
+
+    entries = [(lab, s["violations"]["all"]) for lab, s in entries if (s.get("violations") or {}).get("all")]
+    if not entries:
+        return None
+    plt = _plt()
+    kinds = list(VIOLATIONS) + ["any"]
+    m = len(entries)
+    width = 0.8 / m
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(kinds) + 0.5 * m), 3.6))
+    top = 0.0
+    for i, (label, v) in enumerate(entries):
+        xs = [j + (i - (m - 1) / 2) * width for j in range(len(kinds))]
+        vals = [100 * ((v["rates"].get(k) or {}).get("mean") or 0.0) for k in kinds]
+        top = max(top, *vals)
+        ax.bar(xs, vals, width=width * 0.95, label=f"{label} ({v['steps']} steps)")
+        for x, k, val in zip(xs, kinds, vals):
+            n = (v["rates"].get(k) or {}).get("k")
+            if n is not None:
+                ax.text(x, val, str(n), ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(range(len(kinds)))
+    ax.set_xticklabels([k.replace("_", " ") for k in kinds], fontsize=8, rotation=15)
+    ax.set_ylim(0, max(1.0, top * 1.15))
+    ax.set_ylabel("% of monitored steps")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
+    what = "constraint violations of the executed (F, v, ω)"
+    ax.set_title(f"{title}: {what}" if title else what, fontsize=10)
+    return _save(fig, path)
+
+
 def write_run_plots(summary: dict, rows: list[dict], out_dir: Path) -> list[Path]:
     """The run directory's figures; returns the paths written."""
     out_dir = Path(out_dir)
@@ -189,7 +228,8 @@ def write_run_plots(summary: dict, rows: list[dict], out_dir: Path) -> list[Path
     paths = [failure_types_png([(title, [(label, summary)])], out_dir / "failure_types.png"),
              success_transition_png([(label, summary)], out_dir / "success_transition.png", title)]
     for p in (roughness_png([(label, summary, rows)], out_dir / "roughness_points.png", title),
-              chamfer_png([(label, summary, rows)], out_dir / "chamfer_widths.png", title)):
+              chamfer_png([(label, summary, rows)], out_dir / "chamfer_widths.png", title),
+              violations_png([(label, summary)], out_dir / "violation_rates.png", title)):
         if p is not None:
             paths.append(p)
     return paths
@@ -208,7 +248,8 @@ def write_compare_plots(by_task: dict[str, dict[str, dict]], rows: dict[str, dic
         paths.append(success_transition_png(entries, out_dir / f"success_transition_{t}.png", t))
         tri = [(p, s, rows[t][p]) for p, s in entries]
         for p in (roughness_png(tri, out_dir / f"roughness_points_{t}.png", t),
-                  chamfer_png(tri, out_dir / f"chamfer_widths_{t}.png", t)):
+                  chamfer_png(tri, out_dir / f"chamfer_widths_{t}.png", t),
+                  violations_png(entries, out_dir / f"violation_rates_{t}.png", t)):
             if p is not None:
                 paths.append(p)
     return paths
