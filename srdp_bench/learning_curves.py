@@ -1,7 +1,10 @@
 """``python -m srdp_bench.learning_curves RUN_DIR [RUN_DIR ...] --out FIG.png``: success against steps.
 
 Reads each training run's periodic evaluations (``--eval-every-epochs``: ``summary.json`` when the
-run has finished, else the resumable ``last.pt``) and plots, per run, the average stage success,
+run has finished, else the resumable ``last.pt``), or a folder of evaluations made after the fact
+from checkpoints the run saved along the way: ``FOLDER/step-NNNNNNN/``, each the ``--out`` of one
+``srdp-eval --checkpoint <the checkpoint at that step> --seeds ...`` (the step is the sub-folder's
+number; their rows are scored as the train CLI scores its own). It plots, per run, the average stage success,
 the average transition success and each stage's success against optimizer steps (up to three
 panels a row, each titled with the run's policy, task and folder name). It prints the
 same numbers as a Markdown table, for docs/training.md.
@@ -23,15 +26,22 @@ from pathlib import Path
 import tyro
 
 
+SNAPSHOT_PREFIX = "step-"
+
+
 def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
-    """(label "policy/task (folder name)", the run's evaluation records) from ``summary.json`` or ``last.pt``."""
+    """(label "policy/task (folder name)", the run's evaluation records) from ``summary.json`` or
+    ``last.pt``, else from a folder of ``step-NNNNNNN/`` evaluations (:func:`snapshot_history`)."""
     summary = run_dir / "summary.json"
     if summary.is_file():
         s = json.loads(summary.read_text())
         return f"{s['policy']}/{s['task']} ({run_dir.name})", with_coverage(run_dir, list(s.get("evals") or []))
     last = run_dir / "last.pt"
     if not last.is_file():
-        raise FileNotFoundError(f"{run_dir}: no summary.json or last.pt (not a training run folder)")
+        if any(run_dir.glob(f"{SNAPSHOT_PREFIX}*/episodes.jsonl")):
+            return snapshot_history(run_dir)
+        raise FileNotFoundError(f"{run_dir}: no summary.json or last.pt (not a training run folder) and no "
+                                f"{SNAPSHOT_PREFIX}N/episodes.jsonl (not a folder of evaluations per step)")
     import torch
 
     p = torch.load(last, map_location="cpu", weights_only=False)
@@ -39,20 +49,48 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
     return f"{cfg['policy']}/{cfg['task']} ({run_dir.name})", with_coverage(run_dir, list(p["train_state"]["eval_history"]))
 
 
+def snapshot_history(folder: Path) -> tuple[str, list[dict]]:
+    """(label, records) from ``folder/step-NNNNNNN/``, each a harness run folder of one checkpoint."""
+    from srdp_bench.evaluation.rows import read_rows
+    from srdp_bench.training import eval_scalars
+
+    evals, label = [], None
+    for sub in sorted(folder.glob(f"{SNAPSHOT_PREFIX}*/episodes.jsonl")):
+        name = sub.parent.name
+        if not name[len(SNAPSHOT_PREFIX):].isdigit():
+            raise ValueError(f"{sub.parent}: name it {SNAPSHOT_PREFIX}<optimizer steps>, e.g. {SNAPSHOT_PREFIX}0008000")
+        rows = read_rows(sub)
+        if not rows:
+            continue
+        first = rows[0]
+        label = label or f"{first.get('policy', '?')}/{first.get('task', '?')} ({folder.name})"
+        evals.append(dict(step=int(name[len(SNAPSHOT_PREFIX):]), epoch="-", seeds=sorted(int(r["seed"]) for r in rows),
+                          scalars=eval_scalars(rows), coverage=mean_coverage(rows)))
+    evals.sort(key=lambda e: e["step"])
+    return label or f"({folder.name})", evals
+
+
 def coverage_at(run_dir: Path, step: int) -> dict[str, float]:
     """{stage: mean coverage} of the process stages in the evaluation rows the run wrote at ``step``
-    (``eval/step-NNNNNNN.jsonl``), over the episodes that reached each stage; {} without that file."""
+    (``eval/step-NNNNNNN.jsonl``); {} without that file."""
     path = run_dir / "eval" / f"step-{step:07d}.jsonl"
     if not path.is_file():
         return {}
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            rows.append(json.loads(line) if line.strip() else {})
+        except ValueError:
+            raise ValueError(f"{path}: line {i} is not a JSON row") from None
+    return mean_coverage(rows)
+
+
+def mean_coverage(rows: list[dict]) -> dict[str, float]:
+    """{stage: mean coverage} of the process stages in harness rows, over the episodes that reached each stage."""
     from srdp_bench.evaluation.runner import PROCESS_KINDS   # the stage kinds whose rows carry a coverage
 
     values: dict[str, list[float]] = {}
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        try:
-            row = json.loads(line) if line.strip() else {}
-        except ValueError:
-            raise ValueError(f"{path}: line {i} is not a JSON row") from None
+    for row in rows:
         for name, st in (row.get("stages") or {}).items():
             cov = (st.get("signals") or {}).get("coverage")
             if st.get("kind") in PROCESS_KINDS and cov is not None and "not_reached" not in (st.get("flags") or []):
@@ -130,7 +168,7 @@ class CurvesConfig:
     """Plot success against training steps from training run folders."""
 
     runs: tyro.conf.Positional[tuple[Path, ...]]
-    """training run folders (--out of python -m srdp_bench.train)"""
+    """training run folders (--out of python -m srdp_bench.train), or folders of step-N/ evaluations"""
     out: Path | None = None
     """PNG to write (default: print the tables only)"""
 

@@ -13,7 +13,9 @@ when :mod:`srdp_bench.baselines` is imported), parses that trainer's config clas
   ``eval/...``), a tqdm bar, ``<out>/summary.json``;
 * checkpoints: ``<out>/last.pt`` every ``checkpoint_every`` steps and at the end (resumable: raw +
   EMA weights, optimizer, scheduler, RNG states, data position), ``<out>/final.pt`` at the end (EMA
-  weights only, what ships; also written to ``--export``). Writes are atomic.
+  weights only, what ships; also written to ``--export``). Writes are atomic. ``--keep-every N``
+  also keeps the export at every N steps as ``<out>/checkpoints/step-NNNNNNN.pt``, to evaluate
+  after the fact (``srdp-learning-curves`` plots such evaluations).
 * ``--resume`` continues from ``<out>/last.pt`` and reproduces the uninterrupted run exactly (same
   config required; the data order is a function of seed and epoch, the noise generator is restored).
 * periodic evaluation (``--eval-every-epochs N``): the EMA policy through the evaluation harness
@@ -53,8 +55,8 @@ from srdp_bench.diffusion.policy import DiffusionPolicy, bare_env_id
 from srdp_bench.policies import PolicyLoadError
 
 # Fields that may differ between a run and its --resume (they do not change the result).
-RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every", "progress",
-                      "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos", "init_from")
+RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every",
+                      "keep_every", "progress", "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos", "init_from")
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
 POSITION_TARGETS = ("tcp", "workpiece", "workpiece-tcp-z", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
@@ -127,6 +129,8 @@ class TrainConfig:
     """steps between tensorboard scalars"""
     checkpoint_every: int = 500
     """steps between resumable checkpoints (<out>/last.pt)"""
+    keep_every: int = 0
+    """also keep the exported weights every N steps as <out>/checkpoints/step-NNNNNNN.pt (0: none)"""
     eval_every_epochs: int = 0
     """evaluate the EMA policy with the harness every N epochs (0: never)"""
     eval_episodes: int = 2
@@ -157,7 +161,7 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "max_trajectories", "eval_every_epochs", "stop_after"):
+        for name in ("warmup_steps", "max_trajectories", "eval_every_epochs", "stop_after", "keep_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
@@ -742,6 +746,8 @@ def train(cfg: TrainConfig, trainer: MethodTrainer | None = None, log: Callable[
                     f"workflow success {scalars.get('workflow_success', float('nan')):.2f}")
             if run.step % cfg.checkpoint_every == 0 and run.step < cfg.steps:
                 run.save_last()
+            if cfg.keep_every and run.step % cfg.keep_every == 0:
+                save_checkpoint(out / "checkpoints" / f"step-{run.step:07d}.pt", run.payload("export"))
             if stop_step is not None and run.step >= stop_step and run.step < cfg.steps:
                 log(f"--stop-after {cfg.stop_after}: stopping at step {run.step} (continue with --resume)")
                 stopped_early = True

@@ -72,6 +72,17 @@ def test_resume_reproduces_the_uninterrupted_run(demos, tmp_path):
     for k in raw_a:
         assert torch.equal(raw_a[k], raw_b[k]), k
         assert torch.equal(ema_a[k], ema_b[k]), k
+    # --keep-every keeps the export at those steps; it may be switched on at a resume
+    assert main(args(demos, b, "--steps", "12", "--resume", "--keep-every", "6")) == 2   # --steps may not change
+    c = tmp_path / "c"
+    assert main(args(demos, c, "--steps", "10", "--stop-after", "4", "--keep-every", "3")) == 0
+    assert main(args(demos, c, "--steps", "10", "--resume", "--keep-every", "5")) == 0
+    kept = sorted(p.name for p in (c / "checkpoints").iterdir())
+    assert kept == ["step-0000003.pt", "step-0000005.pt", "step-0000010.pt"]
+    kept10 = load_checkpoint(c / "checkpoints" / "step-0000010.pt", policy="dp", kind="export")
+    final = load_checkpoint(c / "final.pt", policy="dp", kind="export")
+    assert kept10["meta"]["step"] == 10 and kept10["model"].keys() == final["model"].keys()
+    assert all(torch.equal(kept10["model"][k], final["model"][k]) for k in final["model"])
     # same run, but the resumed session may not change what the result depends on
     assert main(args(demos, b, "--steps", "10", "--resume", "--lr", "0.01")) == 2
     # an existing run is never overwritten without --resume
@@ -236,3 +247,29 @@ def test_learning_curves_add_the_mean_coverage_of_each_process_stage_from_the_ke
     (run / "eval" / "step-0000100.jsonl").write_text('{"stages": \n')       # a damaged rows file is named
     assert learning_curves.main([str(run)]) == 2
     assert "step-0000100.jsonl: line 1 is not a JSON row" in capsys.readouterr().err
+
+
+def test_learning_curves_read_evaluations_of_saved_checkpoints_one_folder_per_step(tmp_path, capsys):
+    from srdp_bench import learning_curves
+
+    def row(seed, a, b):
+        return {"task": "coating", "policy": "acp", "group": 0, "trial": seed - 9001, "seed": seed, "status": "ok",
+                "workflow": ["a", "b"], "success": {"a": a, "b": b}, "transition": {"b": a}, "failures": [],
+                "stages": {"b": {"kind": "polish", "signals": {"coverage": 0.5 if b else 0.1}, "flags": []}}}
+
+    evals = tmp_path / "acp-coating-evals"
+    for step, outcomes in ((12000, [(True, True), (True, False)]), (4000, [(False, False), (True, False)])):
+        d = evals / f"step-{step:07d}"           # srdp-eval --checkpoint <snapshot> --seeds 9001-9002 --out d
+        d.mkdir(parents=True)
+        (d / "episodes.jsonl").write_text("".join(json.dumps(row(9001 + i, a, b)) + "\n"
+                                                  for i, (a, b) in enumerate(outcomes)))
+    assert learning_curves.main([str(evals), "--out", str(tmp_path / "c.png")]) == 0
+    text = capsys.readouterr().out
+    assert "**acp/coating (acp-coating-evals)** (seeds 9001-9002)" in text
+    lines = [ln for ln in text.splitlines() if ln.startswith("| 4000 ") or ln.startswith("| 12000 ")]
+    assert lines == ["| 4000 | - | 0.25 | 0.50 | 0.50 | 0.00 | 0.10 |",          # sorted by step, not by name
+                     "| 12000 | - | 0.75 | 1.00 | 1.00 | 0.50 | 0.30 |"]
+    (evals / "step-late").mkdir()
+    (evals / "step-late" / "episodes.jsonl").write_text("")
+    assert learning_curves.main([str(evals)]) == 2
+    assert "name it step-<optimizer steps>" in capsys.readouterr().err
