@@ -162,7 +162,9 @@ def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadErro
     except ValueError as exc:
         raise UsageError(f"protocol {sp.protocol.name!r}, task {sp.task!r}: {exc}") from None
     try:
-        return make_policy(name, env, sp.task, sp.checkpoint)
+        policy = make_policy(name, env, sp.task, sp.checkpoint)
+        sp.loaded_checkpoint = getattr(policy, "checkpoint_path", None)   # run.json records its SHA-256
+        return policy
     except UnknownPolicyError as exc:
         raise UsageError(str(exc)) from None
     except (PolicyLoadError, FileNotFoundError) as exc:

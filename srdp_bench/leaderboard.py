@@ -240,7 +240,7 @@ def _planned_keys(man: dict, task: str) -> set | None:
 def _checkpoint_for(man: dict, policy: str, task: str) -> tuple[dict | None, bool]:
     """(checkpoint info, captured now?) for one task's run."""
     prov = man.get("provenance") or {}
-    if "checkpoint" in prov:
+    if prov.get("checkpoint"):            # recorded at run time (None: a default the run did not resolve)
         return prov["checkpoint"], False
     given = man.get("checkpoint")
     if given:

@@ -38,6 +38,8 @@ class Policy(abc.ABC):
 
     #: True only for policies that read privileged env state (the scripted expert).
     privileged: bool = False
+    #: the checkpoint file the policy was loaded from (the harness records its SHA-256 with the run), if any
+    checkpoint_path: Path | None = None
 
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode (clear observation history and queued actions)."""

@@ -6,6 +6,8 @@ Policies (``--plugin _eval_fakes`` with ``tests/`` on PYTHONPATH in subprocesses
 * ``test-slow``: ``test-hold`` plus a short sleep per step (for kill-and-resume).
 * ``test-raise``: ``test-hold`` that raises at step 3 of every episode with an odd seed.
 * ``test-ckpt``: needs a checkpoint file whose text is ``ok``; else PolicyLoadError naming it.
+* ``test-shipped``: ``test-hold`` whose default checkpoint (no ``--checkpoint``) is the file
+  ``$SRDP_TEST_SHIPPED`` names, as a shipped one; it records the file as ``checkpoint_path``.
 * ``test-die``: ``test-hold`` whose process exits (``os._exit``, as a killed Ray actor) at step 3 of
   seed 942 the first time and of seed 943 every time; each ``reset(seed)`` appends the seed to
   ``$SRDP_TEST_DIE_DIR/runs.txt`` (the folder also holds the "died once" marker).
@@ -91,6 +93,16 @@ def _ckpt(env, task, checkpoint):
     if Path(checkpoint).read_text().strip() != "ok":
         raise PolicyLoadError(f"checkpoint {checkpoint} is corrupt (expected the text 'ok')")
     return HoldPolicy(env)
+
+
+SHIPPED_VAR = "SRDP_TEST_SHIPPED"
+
+
+@register_policy("test-shipped")
+def _shipped(env, task, checkpoint):
+    policy = HoldPolicy(env)
+    policy.checkpoint_path = Path(checkpoint or os.environ[SHIPPED_VAR])
+    return policy
 
 
 DIE_DIR_VAR = "SRDP_TEST_DIE_DIR"

@@ -110,9 +110,10 @@ def test_missing_corrupt_and_foreign_checkpoints_raise_policy_load_error_naming_
 def test_shipped_coating_checkpoint_is_small_and_loads_by_default():
     path = bc_mlp.default_checkpoint("coating")
     assert path.is_file() and path.stat().st_size < 1_000_000
-    pol = make_policy("bc-mlp", fake_env(66, 18, "CoatingPolishing-v1"), "coating", None)
+    obs_dim = int(torch.load(path, weights_only=True)["obs_dim"])   # that it fits the real env: test_shipped_checkpoints
+    pol = make_policy("bc-mlp", fake_env(obs_dim, 18, "CoatingPolishing-v1"), "coating", None)
     assert pol.checkpoint_path == path
-    a = pol.act(torch.zeros(1, 66))
+    a = pol.act(torch.zeros(1, obs_dim))
     assert a.shape == (1, 18) and torch.isfinite(a).all()
     meta = torch.load(path, weights_only=True)["meta"]
     assert meta["command"].startswith("python -m srdp_bench.baselines.bc_mlp --task coating")

@@ -288,3 +288,23 @@ def test_chamfer_and_compare_plots_from_rows(tmp_path):
     assert "violation_rates_inner.png" in {x.name for x in paths}
     assert "violation_rates.png" in {x.name for x in write_run_plots(s, rows, tmp_path / "run")}
     assert_png(tmp_path / "v" / "violation_rates_inner.png")
+
+
+def test_a_run_of_a_shipped_default_checkpoint_records_which_file_it_loaded(proto, tmp_path, monkeypatch, capsys):
+    from srdp_bench.provenance import sha256_file
+
+    shipped = tmp_path / "test-shipped_coating.pt"
+    shipped.write_text("weights v1")
+    monkeypatch.setenv("SRDP_TEST_SHIPPED", str(shipped))
+    d = tmp_path / "run"
+    assert ev(proto, "--policy", "test-shipped", "--task", "coating", "--seeds", "901", "--out", str(d)) == 0
+    man = json.loads((d / "run.json").read_text())
+    assert man["checkpoint"] is None                      # what was asked: the default
+    assert man["checkpoint_sha256"] == sha256_file(shipped) == man["provenance"]["checkpoint"]["sha256"]
+    # the default file changed under a run that is not finished: resuming it is refused, naming the hash
+    shipped.write_text("weights v2")
+    assert ev(proto, "--policy", "test-shipped", "--task", "coating", "--seeds", "901,902", "--out", str(d),
+              "--resume") == 2
+    assert "checkpoint_sha256" in capsys.readouterr().err
+    assert len(R.read_rows(d / "episodes.jsonl")) == 1
+

@@ -162,6 +162,19 @@ def test_provenance_recorded_by_the_run_is_kept(tmp_path, lb):
     assert problems([lb]) == []
 
 
+def test_a_run_that_did_not_resolve_its_default_checkpoint_gets_it_captured_at_add(tmp_path, lb, monkeypatch):
+    from srdp_bench import provenance as PV
+
+    shipped = tmp_path / "repo" / "srdp_bench" / "data" / "checkpoints" / "toy_alpha.pt"
+    shipped.parent.mkdir(parents=True)
+    shipped.write_bytes(b"shipped weights")
+    monkeypatch.setattr(LB, "REPO_ROOT", tmp_path / "repo")
+    prov = PV.collect(["srdp_bench/eval.py", "--policy", "toy"], checkpoint=None)   # older runs recorded None
+    _, rec = added(tmp_path, lb, provenance=prov)
+    p = rec["provenance"]
+    assert p["checkpoints"]["alpha"]["sha256"] == PV.sha256_file(shipped) and p["captured_at_add"] == ["checkpoints"]
+
+
 def test_task_all_run_dir_makes_one_record_with_both_tasks(tmp_path, lb):
     top = tmp_path / "all"
     pf = write_protocol(tmp_path / "p.toml", {"alpha": [[1, 2], [3, 4]], "beta": [[5, 6], [7, 8]]})

@@ -12,6 +12,7 @@ and :meth:`sample_chunk` (extra conditioning, guidance/projection hooks).
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -118,7 +119,10 @@ class DiffusionPolicy(Policy):
             raise PolicyLoadError(f"checkpoint {source}: action normaliser ({norm['action'].dim} dims), codec "
                                   f"({codec.raw_dim} -> {codec.encoded_dim}) and action_dim ({payload['action_dim']}) "
                                   f"disagree")
-        return cls(model, norm, cfg, codec=codec, name=payload["policy"], device=device, payload=payload, **kwargs)
+        policy = cls(model, norm, cfg, codec=codec, name=payload["policy"], device=device, payload=payload, **kwargs)
+        if Path(source).is_file():
+            policy.checkpoint_path = Path(source)
+        return policy
 
     # ------------------------------------------------------------------ Policy interface
     def reset(self, seed: int | None = None) -> None:

@@ -44,7 +44,8 @@ DERIVED = ("summary.json", "tables.md", "failure_types.png", "success_transition
            "chamfer_widths.png")
 RESUME_KEYS = ("policy", "checkpoint", "task", "protocol", "protocol_version", "workflow", "prompting",
                "max_episode_steps")
-#: compared on --resume where the earlier run.json has them (older run directories lack them)
+#: compared on --resume where both run.json files know them (older run directories lack them; a shipped
+#: default checkpoint's SHA-256 is known once the policy is built)
 RESUME_KEYS_IF_RECORDED = ("checkpoint_sha256", "task_version")
 
 
@@ -66,6 +67,8 @@ class RunSpec:
     run_dir: Path
     prompting: bool = True
     seeds_source: str = "protocol"
+    #: the file the policy was loaded from when ``checkpoint`` is None (its shipped default), once built
+    loaded_checkpoint: Path | None = None
 
     @property
     def workflow(self):
@@ -83,7 +86,7 @@ class RunSpec:
         from srdp_bench import __version__
         from srdp_bench.provenance import collect, sha256_file
 
-        ckpt = Path(self.checkpoint) if self.checkpoint else None
+        ckpt = Path(self.checkpoint) if self.checkpoint else self.loaded_checkpoint
         return {"schema": 1, "policy": self.policy, "checkpoint": self.checkpoint,
                 "checkpoint_sha256": sha256_file(ckpt) if ckpt is not None and ckpt.is_file() else None,
                 "task": self.task, "task_version": task_version(self.task),
@@ -92,7 +95,7 @@ class RunSpec:
                 "workflow": list(self.workflow) if self.workflow else None, "prompting": self.prompting,
                 "max_episode_steps": self.max_episode_steps, "seeds": self.seeds_source, "plan": self.plan(),
                 "srdp_bench_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "provenance": collect(argv=sys.argv, checkpoint=self.checkpoint)}
+                "provenance": collect(argv=sys.argv, checkpoint=ckpt)}
 
     def row_meta(self) -> dict:
         return {"policy": self.policy, "checkpoint": self.checkpoint, "protocol": self.protocol.name,
@@ -168,7 +171,7 @@ def manifest_diff(old: dict, new: dict, rows: list[dict]) -> list[str]:
     """What differs between an earlier run (its run.json and rows) and the run asked for now."""
     diff = [f"{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in RESUME_KEYS if old.get(k) != new.get(k)]
     diff += [f"{k}: {old[k]!r} there, {new.get(k)!r} now" for k in RESUME_KEYS_IF_RECORDED
-             if k in old and old[k] != new.get(k)]
+             if old.get(k) is not None and new.get(k) is not None and old[k] != new[k]]
     plan = {tuple(k) for k in new["plan"]}
     outside = [k for k in old.get("plan") or [] if tuple(k) not in plan]
     outside += [[r["group"], r["trial"], r["seed"]] for r in rows
