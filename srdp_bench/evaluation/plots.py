@@ -124,12 +124,13 @@ def roughness_png(entries: list[tuple[str, dict, list[dict]]], path: Path, title
                 continue
             off = (i - (m - 1) / 2) * 0.18
             xs = [p["index"] + 1 + off for p in r["points"]]
+            color = f"C{i}"    # one colour per method, as in the bar figures
             ax.errorbar(xs, [p["final"]["mean"] for p in r["points"]], yerr=[p["final"]["std"] or 0 for p in r["points"]],
-                        fmt="o-", capsize=3, ms=4, label=f"{label} final")
+                        fmt="o-", capsize=3, ms=4, color=color, label=f"{label} final")
             for row in rows:
                 fin = (row.get("ra_points", {}).get(reg) or {}).get("final") or []
                 ax.scatter([k + 1 + off for k in range(len(fin))], fin, s=6, alpha=0.25, color="k", zorder=1)
-            ax.plot(xs, [p["initial_mean"] for p in r["points"]], "x--", alpha=0.6, label=f"{label} initial")
+            ax.plot(xs, [p["initial_mean"] for p in r["points"]], "x--", alpha=0.6, color=color, label=f"{label} initial")
             if not band_done and r.get("target") and r.get("log_tolerance") is not None:
                 lo, hi = r["target"] * math.exp(-r["log_tolerance"]), r["target"] * math.exp(r["log_tolerance"])
                 ax.axhspan(lo, hi, color="green", alpha=0.12, label="target band")
@@ -159,7 +160,7 @@ def chamfer_png(entries: list[tuple[str, dict, list[dict]]], path: Path, title: 
         locs = s["chamfer"]["locations"]
         off = (i - (m - 1) / 2) * 0.18
         axes[0].errorbar([k + 1 + off for k in range(len(locs))], [d["mean"] for d in locs],
-                         yerr=[d["std"] or 0 for d in locs], fmt="o-", capsize=3, ms=4, label=label)
+                         yerr=[d["std"] or 0 for d in locs], fmt="o-", capsize=3, ms=4, color=f"C{i}", label=label)
         vals = [v for r in rows for v in ((r.get("chamfer") or {}).get("width_mm") or []) if v is not None]
         data.append(vals)
         labels.append(label)
