@@ -56,7 +56,8 @@ from srdp_bench.policies import PolicyLoadError
 
 # Fields that may differ between a run and its --resume (they do not change the result).
 RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every",
-                      "keep_every", "progress", "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed", "demos", "init_from")
+                      "keep_every", "progress", "time_budget_min", "eval_every_epochs", "eval_episodes", "eval_seed",
+                      "demos", "init_from")
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": torch.bfloat16}
 POSITION_TARGETS = ("tcp", "workpiece", "workpiece-tcp-z", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
