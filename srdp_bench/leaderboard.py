@@ -833,6 +833,21 @@ def _version_key(version: str) -> tuple:
     return tuple(int(p) if p.isdigit() else p for p in re.split(r"[.-]", str(version)))
 
 
+def _tables_by_protocol_version(task: str, recs: list[dict], title: str) -> list[str]:
+    """One ranked table per protocol version, newest first: runs under different versions of a
+    protocol were measured differently and are never ranked together."""
+    versions = sorted({r["protocol"]["version"] for r in recs}, key=_version_key, reverse=True)
+    out = []
+    for n, version in enumerate(versions):
+        heading = title if n == 0 else f"{title}, protocol `{version}`"
+        lines = _task_tables(task, [r for r in recs if r["protocol"]["version"] == version], heading)
+        if n:
+            lines[1:1] = ["", f"Runs under an earlier version of the protocol than `{versions[0]}`: not comparable "
+                          "with the table above."]
+        out += lines
+    return out
+
+
 def render_markdown(records: list[dict]) -> str:
     """``leaderboard/README.md`` for ``records`` (deterministic: no timestamps of its own)."""
     tasks = sorted({t for r in records for t in r["tasks"]})
@@ -868,11 +883,11 @@ def render_markdown(records: list[dict]) -> str:
                 out += [f"Runs on an earlier version of the task data than `{versions[0]}`: not comparable with the "
                         "tables above.", ""]
             if comp:
-                out += _task_tables(t, comp, "Comparison")
+                out += _tables_by_protocol_version(t, comp, "Comparison")
             else:
                 out += ["### Comparison", "", "No comparison runs yet.", ""]
             if abl:
-                out += _task_tables(t, abl, "Ablation (simplified workflows)")
+                out += _tables_by_protocol_version(t, abl, "Ablation (simplified workflows)")
     if records:
         out += _provenance_table(records)
     marks = []

@@ -26,9 +26,6 @@ from pathlib import Path
 import tyro
 
 
-SNAPSHOT_PREFIX = "step-"
-
-
 def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
     """(label "policy/task (folder name)", the run's evaluation records) from ``summary.json`` or
     ``last.pt``, else from a folder of ``step-NNNNNNN/`` evaluations (:func:`snapshot_history`)."""
@@ -36,6 +33,8 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
     if summary.is_file():
         s = json.loads(summary.read_text())
         return f"{s['policy']}/{s['task']} ({run_dir.name})", with_coverage(run_dir, list(s.get("evals") or []))
+    from srdp_bench.training import STEP_PREFIX as SNAPSHOT_PREFIX
+
     last = run_dir / "last.pt"
     if not last.is_file():
         if any(run_dir.glob(f"{SNAPSHOT_PREFIX}*/episodes.jsonl")):
@@ -52,7 +51,7 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
 def snapshot_history(folder: Path) -> tuple[str, list[dict]]:
     """(label, records) from ``folder/step-NNNNNNN/``, each a harness run folder of one checkpoint."""
     from srdp_bench.evaluation.rows import read_rows
-    from srdp_bench.training import eval_scalars
+    from srdp_bench.training import STEP_PREFIX as SNAPSHOT_PREFIX, eval_scalars
 
     evals, label = [], None
     for sub in sorted(folder.glob(f"{SNAPSHOT_PREFIX}*/episodes.jsonl")):
@@ -73,7 +72,9 @@ def snapshot_history(folder: Path) -> tuple[str, list[dict]]:
 def coverage_at(run_dir: Path, step: int) -> dict[str, float]:
     """{stage: mean coverage} of the process stages in the evaluation rows the run wrote at ``step``
     (``eval/step-NNNNNNN.jsonl``); {} without that file."""
-    path = run_dir / "eval" / f"step-{step:07d}.jsonl"
+    from srdp_bench.training import step_name
+
+    path = run_dir / "eval" / f"{step_name(step)}.jsonl"
     if not path.is_file():
         return {}
     rows = []

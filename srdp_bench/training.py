@@ -353,6 +353,15 @@ def get_trainer(name: str) -> MethodTrainer:
 
 
 # ---------------------------------------------------------------------- helpers
+STEP_PREFIX = "step-"
+
+
+def step_name(step: int) -> str:
+    """``step-NNNNNNN``: how a file or folder of the run at optimizer step ``step`` is named
+    (evaluation rows ``eval/<name>.jsonl``, kept checkpoints ``checkpoints/<name>.pt``)."""
+    return f"{STEP_PREFIX}{step:07d}"
+
+
 def lr_lambda(warmup: int, total: int) -> Callable[[int], float]:
     """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
     def f(step: int) -> float:
@@ -651,7 +660,7 @@ class Run:
         scalars = eval_scalars(rows)
         scalars["wall_s"] = round(time.perf_counter() - t0, 2)
         # the harness's rows (stages, failure flags, process signals) stay with the run, for the failure types
-        atomic_write_text(self.cfg.out_dir / "eval" / f"step-{self.step:07d}.jsonl",
+        atomic_write_text(self.cfg.out_dir / "eval" / f"{step_name(self.step)}.jsonl",
                           "".join(json.dumps(_jsonable(r)) + "\n" for r in rows))
         self.eval_history.append(dict(step=self.step, epoch=self.epoch + 1, seeds=seeds, scalars=scalars))
         return scalars
@@ -748,7 +757,7 @@ def train(cfg: TrainConfig, trainer: MethodTrainer | None = None, log: Callable[
             if run.step % cfg.checkpoint_every == 0 and run.step < cfg.steps:
                 run.save_last()
             if cfg.keep_every and run.step % cfg.keep_every == 0:
-                save_checkpoint(out / "checkpoints" / f"step-{run.step:07d}.pt", run.payload("export"))
+                save_checkpoint(out / "checkpoints" / f"{step_name(run.step)}.pt", run.payload("export"))
             if stop_step is not None and run.step >= stop_step and run.step < cfg.steps:
                 log(f"--stop-after {cfg.stop_after}: stopping at step {run.step} (continue with --resume)")
                 stopped_early = True

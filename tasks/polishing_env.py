@@ -701,9 +701,19 @@ class PolishingTaskEnv(BaseEnv):
         """Jump ``env_idx`` (default all) over the stages before ``target`` without judging them
         (``info["skipped"]``) and build ``target``'s entry state as ``prompt_stage`` does; the
         harness uses this for the paper's simplified ablation workflows. ``target`` may be the
-        number of stages (the rest of the workflow is skipped)."""
+        number of stages (the rest of the workflow is skipped).
+
+        The region of each jumped process stage is left as a passed stage leaves it
+        (:meth:`~tasks.process_sim.SurfaceRegion.finish_as_passed`: worked, at the target Ra, a
+        chamfer deburred and in band), so the observation's ``surface_finish`` reads it as done,
+        as it would after that stage in the full workflow."""
         mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         mask[slice(None) if env_idx is None else env_idx] = True
+        live = mask & ~self.tracker.workflow_done
+        for st in self.cfg.stages:
+            jumped = live & (self.tracker.stage <= st.index) & (st.index < int(target))
+            if st.kind in PROCESS_KINDS and bool(jumped.any()):
+                self.regions[st["region"]].finish_as_passed(jumped, st.params)
         self.tracker.skip_to(mask, target)
         self.acc[mask] = 0
         self.timers[mask] = 0

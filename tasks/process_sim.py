@@ -299,6 +299,15 @@ class SurfaceRegion:
         self.dust_made = self.dust_made + made
         self.dwell = self.dwell + weights * dt
 
+    def finish_as_passed(self, env_mask: torch.Tensor, params: dict) -> None:
+        """Leave envs ``env_mask`` (N,) bool as a passed stage on this region leaves it, without
+        simulating it (a skipped stage of a simplified workflow): every cell worked for at least
+        ``params["min_dwell"]`` s and at Ra ``params["target_ra"]`` um. Depth and dust are left as
+        they are (removal is not simulated)."""
+        m = env_mask.to(self.device).unsqueeze(1)
+        self.dwell = torch.where(m, self.dwell.clamp(min=float(params["min_dwell"])), self.dwell)
+        self.ra = torch.where(m, torch.full_like(self.ra, float(params["target_ra"])), self.ra)
+
     def vacuum(self, weights: torch.Tensor, dt: float, rates: ProcessRates) -> None:
         """Remove dust under the nozzle; weights (N, M) in [0, 1]."""
         self.dust = self.dust * torch.exp(-rates.pickup_rate * dt * weights)
@@ -375,6 +384,16 @@ class ChamferRegion(SurfaceRegion):
     def width_points(self) -> torch.Tensor:
         """(N, P) chamfer width at the measurement locations, mm."""
         return self.width()[:, self.points]
+
+    def finish_as_passed(self, env_mask: torch.Tensor, params: dict) -> None:
+        """As :meth:`SurfaceRegion.finish_as_passed`, and the burrs removed with every cell's
+        chamfer at the middle of ``params["width_band"]`` mm (at least its current width): the
+        depth that takes."""
+        super().finish_as_passed(env_mask, params)
+        lo, hi = params["width_band"]
+        depth = self.burr0 + ((0.5 * (lo + hi) - self.width0) / self.width_per_um).clamp(min=0.0)
+        m = env_mask.to(self.device).unsqueeze(1)
+        self.depth = torch.where(m, torch.maximum(self.depth, depth), self.depth)
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         return dict(super().state_tensors(), burr0=self.burr0, width0=self.width0)

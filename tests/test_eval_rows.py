@@ -112,6 +112,13 @@ def test_episodes_quick_seed_override_and_shards():
             P.parse_seeds(bad)
 
 
+def test_a_protocol_may_carry_its_own_version(tmp_path):
+    f = tmp_path / "p.toml"
+    body = '[protocol.{n}]\ngroups = 1\ntrials = 1\n{v}[protocol.{n}.task.coating]\nseeds = [[{s}]]\n'
+    f.write_text('version = "file-1"\n' + body.format(n="a", v="", s=1) + body.format(n="b", v='version = "b-2"\n', s=2))
+    assert (P.load_protocol("a", f).version, P.load_protocol("b", f).version) == ("file-1", "b-2")
+
+
 def test_malformed_protocol_file_is_named(tmp_path):
     f = tmp_path / "p.toml"
     f.write_text('version = "x"\n[protocol.a]\ngroups = 2\ntrials = 2\n[protocol.a.task.coating]\n'

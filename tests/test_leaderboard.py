@@ -232,6 +232,16 @@ def test_render_sorts_by_success_then_transition_and_separates_ablation(tmp_path
     assert "[abl](runs/abl.json)" in abl and "2026-01-02" in comp
 
 
+def test_render_never_ranks_runs_of_two_protocol_versions_together(tmp_path, lb):
+    _, new = added(tmp_path, lb, "new", policy="weak", fails=3, seed0=10)
+    _, old = added(tmp_path, lb, "old", policy="strong", fails=0, seed0=20)
+    old["protocol"]["version"] = "toy-0"
+    text = LB.render_markdown([new, old])
+    latest, earlier = text.split("### Comparison, protocol `toy-0`")
+    assert "| weak |" in latest and "| strong |" not in latest.split("## Runs")[0]
+    assert "earlier version of the protocol than `toy-1`" in earlier and "| 1 | strong |" in earlier
+
+
 def test_render_refuses_an_invalid_leaderboard(tmp_path, lb):
     path, rec = added(tmp_path, lb)
     rec["policy"] = 5

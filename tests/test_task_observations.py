@@ -105,3 +105,28 @@ def test_the_surface_map_follows_the_worked_cells_and_never_carries_roughness(en
     again = _extra(env)
     assert all(torch.equal(again["surface_finish"][k], after[k]) for k in after)
     assert not any("ra" in k.split("_") for k in again)
+
+
+def test_a_skipped_process_stage_leaves_its_region_as_a_passed_stage_would(env):
+    """The ablation's simplified workflows jump over process stages: their regions read as done in
+    ``surface_finish`` (what the policy saw after that stage in every demonstration) and carry the
+    passed stage's outcome; the stage skipped into is untouched."""
+    u = env.unwrapped
+    env.reset(seed=9404)
+    last = max(st.index for st in u.cfg.stages if st.kind in ("polish", "chamfer"))
+    jumped = [st for st in u.cfg.stages if st.kind in ("polish", "chamfer") and st.index < last]
+    assert jumped
+    fresh = _extra(env)["surface_finish"][u.cfg.stages[last]["region"]].clone()
+    u.skip_to_stage(last)
+    finish = _extra(env)["surface_finish"]
+    for st in jumped:
+        region = u.regions[st["region"]]
+        assert torch.equal(finish[st["region"]], torch.ones_like(finish[st["region"]])), st.name
+        assert float(region.coverage(st["min_dwell"])[0]) == 1.0
+        assert torch.allclose(region.ra_points(), torch.full_like(region.ra_points(), st["target_ra"]))
+        if st.kind == "chamfer":
+            lo, hi = st["width_band"]
+            w = region.width_points()
+            assert bool(((w >= lo) & (w <= hi)).all()) and float(region.burr().max()) == 0.0
+    assert torch.equal(finish[u.cfg.stages[last]["region"]], fresh)
+    assert bool(u.get_info()["skipped"][0, jumped[0].index])

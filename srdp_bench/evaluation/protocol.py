@@ -108,7 +108,7 @@ def load_protocol(name: str, path: Path | str | None = None) -> Protocol:
         raise ProtocolError(f"unknown protocol {name!r}; valid: {', '.join(sorted(protos)) or '(none)'} (file {path})")
     p = protos[name]
     try:
-        version = str(raw["version"])
+        version = str(p.get("version", raw["version"]))     # a protocol's own version, else the file's
         groups, trials = int(p["groups"]), int(p["trials"])
         tasks = {}
         for task, t in p.get("task", {}).items():

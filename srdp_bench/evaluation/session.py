@@ -84,18 +84,19 @@ class RunSpec:
 
     def manifest(self) -> dict:
         from srdp_bench import __version__
-        from srdp_bench.provenance import collect, sha256_file
+        from srdp_bench.provenance import collect
 
         ckpt = Path(self.checkpoint) if self.checkpoint else self.loaded_checkpoint
+        prov = collect(argv=sys.argv, checkpoint=ckpt if ckpt is not None and ckpt.is_file() else None)
         return {"schema": 1, "policy": self.policy, "checkpoint": self.checkpoint,
-                "checkpoint_sha256": sha256_file(ckpt) if ckpt is not None and ckpt.is_file() else None,
+                "checkpoint_sha256": prov["checkpoint"]["sha256"] if prov["checkpoint"] else None,
                 "task": self.task, "task_version": task_version(self.task),
                 "protocol": self.protocol.name, "protocol_version": self.protocol.version,
                 "protocol_file": _shown_path(self.protocol.path),
                 "workflow": list(self.workflow) if self.workflow else None, "prompting": self.prompting,
                 "max_episode_steps": self.max_episode_steps, "seeds": self.seeds_source, "plan": self.plan(),
                 "srdp_bench_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "provenance": collect(argv=sys.argv, checkpoint=ckpt)}
+                "provenance": prov}
 
     def row_meta(self) -> dict:
         return {"policy": self.policy, "checkpoint": self.checkpoint, "protocol": self.protocol.name,
