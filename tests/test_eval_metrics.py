@@ -254,6 +254,10 @@ def test_roughness_per_point_and_chamfer_distribution():
     for r in rows:
         r["chamfer"]["spec"] = {"width_band": [0.45, 0.7]}
     assert summarize(rows)["chamfer"]["in_band"] == pytest.approx(4 / 6)   # 0.4 and 0.8 are out
+    rows[1]["chamfer"]["stage"] = None          # a simplified workflow skipped the chamfer: no measurement
+    assert summarize(rows)["chamfer"]["width_mm"]["n"] == 3
+    rows[0]["chamfer"]["stage"] = None
+    assert summarize(rows)["chamfer"] is None
 
 
 def test_mixing_tasks_or_policies_is_refused():

@@ -316,8 +316,14 @@ def _roughness(rows: list[dict], stages: list[str]) -> dict:
     return out
 
 
+def chamfer_records(rows: list[dict]) -> list[dict]:
+    """The rows' ``chamfer`` entries with widths, of episodes that ran the chamfer stage (a
+    simplified workflow that skips it leaves no measurement of its own)."""
+    return [r["chamfer"] for r in rows if r.get("chamfer") and r["chamfer"].get("stage") and r["chamfer"].get("width_mm")]
+
+
 def _chamfer(rows: list[dict]) -> dict | None:
-    recs = [r["chamfer"] for r in rows if r.get("chamfer") and r["chamfer"].get("width_mm")]
+    recs = chamfer_records(rows)
     if not recs:
         return None
     n = max(len(x["width_mm"]) for x in recs)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .metrics import CATEGORIES
+from .metrics import CATEGORIES, chamfer_records
 from .tables import pretty
 
 COLORS = {"STF": "#d62728", "CSF": "#1f77b4", "PPF": "#ff7f0e", "OTH": "#7f7f7f"}
@@ -161,7 +161,7 @@ def chamfer_png(entries: list[tuple[str, dict, list[dict]]], path: Path, title: 
         off = (i - (m - 1) / 2) * 0.18
         axes[0].errorbar([k + 1 + off for k in range(len(locs))], [d["mean"] for d in locs],
                          yerr=[d["std"] or 0 for d in locs], fmt="o-", capsize=3, ms=4, color=f"C{i}", label=label)
-        vals = [v for r in rows for v in ((r.get("chamfer") or {}).get("width_mm") or []) if v is not None]
+        vals = [v for c in chamfer_records(rows) for v in c["width_mm"] if v is not None]
         data.append(vals)
         labels.append(label)
     band = (entries[0][1]["chamfer"].get("spec") or {}).get("width_band")
