@@ -325,6 +325,7 @@ def build_record(run_path: Path, *, run_id: str | None = None, command: str | No
     hw = pick("hardware", PV.hardware)
     vers = pick("versions", PV.versions)
     cmd = pick("command", lambda: command)
+    cmd = PV.shareable_command(cmd) if cmd else cmd      # runs made before run.json showed paths so
     ckpts, ck_now = {}, False
     for m in mans:
         ckpts[m["task"]], now_ = _checkpoint_for(m, der["policy"], m["task"])

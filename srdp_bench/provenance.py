@@ -113,11 +113,38 @@ def package_version() -> str:
 
 
 def command(argv: list[str] | None = None, module: str | None = None) -> str:
-    """The command line as a shell string: ``python -m MODULE ARGS`` (``module`` given) or ``argv`` joined."""
+    """The command line as a shell string: ``python -m MODULE ARGS`` (``module`` given) or ``argv``
+    joined, its paths as :func:`shareable_command` shows them."""
     argv = list(sys.argv if argv is None else argv)
     if module:
-        return shlex.join(["python", "-m", module, *argv[1:]])
-    return shlex.join(argv)
+        return shareable_command(shlex.join(["python", "-m", module, *argv[1:]]))
+    return shareable_command(shlex.join(argv))
+
+
+def shareable_command(cmd: str, home: Path | str | None = None) -> str:
+    """``cmd`` with each absolute path argument (also ``--flag=PATH``) shown relative to the
+    repository when inside it and as ``~/...`` when under the home folder, so that a record a run
+    shares names no one's machine; other arguments are unchanged."""
+    home = Path(home or Path.home())
+
+    def shown(arg: str) -> str:
+        flag, eq, value = arg.partition("=") if arg.startswith("--") and "=" in arg else ("", "", arg)
+        if not value.startswith("/"):
+            return arg
+        p = Path(value)
+        inside = display_path(p)
+        if not Path(inside).is_absolute():
+            value = inside
+        elif p.is_relative_to(home) and home != Path("/"):
+            value = "~/" + p.relative_to(home).as_posix()
+        return flag + eq + value
+
+    try:
+        parts = [shown(x) for x in shlex.split(cmd)]
+    except ValueError:        # not shell syntax: leave it as it is
+        return cmd
+    # as shlex.join, but a plain ``~/...`` stays unquoted, so that a shell still expands it
+    return " ".join(x if x.startswith("~/") and shlex.quote(x[2:]) == x[2:] else shlex.quote(x) for x in parts)
 
 
 def checkpoint_info(path: Path | str | None) -> dict | None:

@@ -386,3 +386,15 @@ def test_refresh_recomputes_summaries_from_the_rows_and_nothing_else(tmp_path, l
     with pytest.raises(LB.LeaderboardError, match="tampered"):
         LB.refresh(lb)
     assert path.read_bytes() == before
+
+
+def test_a_recorded_command_names_no_ones_machine(tmp_path, lb):
+    from srdp_bench import provenance as PV
+
+    home = tmp_path / "home"
+    cmd = f"python -m srdp_bench.eval --out {home}/runs/x --checkpoint={PV.REPO_ROOT}/a.pt --seeds 1-3"
+    assert PV.shareable_command(cmd, home=home) == "python -m srdp_bench.eval --out ~/runs/x --checkpoint=a.pt --seeds 1-3"
+    assert PV.shareable_command("python -m x --out '/srv/a b'", home=home) == "python -m x --out '/srv/a b'"
+    run = make_run(tmp_path / "r")
+    rec = json.loads(LB.add(run, lb, run_id="r", command=f"python -m srdp_bench.eval --out {Path.home()}/r").read_text())
+    assert rec["provenance"]["command"] == "python -m srdp_bench.eval --out ~/r"
