@@ -33,14 +33,14 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
     if summary.is_file():
         s = json.loads(summary.read_text())
         return f"{s['policy']}/{s['task']} ({run_dir.name})", with_coverage(run_dir, list(s.get("evals") or []))
-    from srdp_bench.training import STEP_PREFIX as SNAPSHOT_PREFIX
+    from srdp_bench.training import STEP_PREFIX
 
     last = run_dir / "last.pt"
     if not last.is_file():
-        if any(run_dir.glob(f"{SNAPSHOT_PREFIX}*/episodes.jsonl")):
+        if any(run_dir.glob(f"{STEP_PREFIX}*/episodes.jsonl")):
             return snapshot_history(run_dir)
         raise FileNotFoundError(f"{run_dir}: no summary.json or last.pt (not a training run folder) and no "
-                                f"{SNAPSHOT_PREFIX}N/episodes.jsonl (not a folder of evaluations per step)")
+                                f"{STEP_PREFIX}N/episodes.jsonl (not a folder of evaluations per step)")
     import torch
 
     p = torch.load(last, map_location="cpu", weights_only=False)
@@ -51,19 +51,19 @@ def eval_history(run_dir: Path) -> tuple[str, list[dict]]:
 def snapshot_history(folder: Path) -> tuple[str, list[dict]]:
     """(label, records) from ``folder/step-NNNNNNN/``, each a harness run folder of one checkpoint."""
     from srdp_bench.evaluation.rows import read_rows
-    from srdp_bench.training import STEP_PREFIX as SNAPSHOT_PREFIX, eval_scalars
+    from srdp_bench.training import STEP_PREFIX, eval_scalars
 
     evals, label = [], None
-    for sub in sorted(folder.glob(f"{SNAPSHOT_PREFIX}*/episodes.jsonl")):
+    for sub in sorted(folder.glob(f"{STEP_PREFIX}*/episodes.jsonl")):
         name = sub.parent.name
-        if not name[len(SNAPSHOT_PREFIX):].isdigit():
-            raise ValueError(f"{sub.parent}: name it {SNAPSHOT_PREFIX}<optimizer steps>, e.g. {SNAPSHOT_PREFIX}0008000")
+        if not name[len(STEP_PREFIX):].isdigit():
+            raise ValueError(f"{sub.parent}: name it {STEP_PREFIX}<optimizer steps>, e.g. {STEP_PREFIX}0008000")
         rows = read_rows(sub)
         if not rows:
             continue
         first = rows[0]
         label = label or f"{first.get('policy', '?')}/{first.get('task', '?')} ({folder.name})"
-        evals.append(dict(step=int(name[len(SNAPSHOT_PREFIX):]), epoch="-", seeds=sorted(int(r["seed"]) for r in rows),
+        evals.append(dict(step=int(name[len(STEP_PREFIX):]), epoch="-", seeds=sorted(int(r["seed"]) for r in rows),
                           scalars=eval_scalars(rows), coverage=mean_coverage(rows)))
     evals.sort(key=lambda e: e["step"])
     return label or f"({folder.name})", evals

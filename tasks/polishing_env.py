@@ -709,12 +709,10 @@ class PolishingTaskEnv(BaseEnv):
         as it would after that stage in the full workflow."""
         mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         mask[slice(None) if env_idx is None else env_idx] = True
-        live = mask & ~self.tracker.workflow_done
+        jumped = self.tracker.skip_to(mask, target)
         for st in self.cfg.stages:
-            jumped = live & (self.tracker.stage <= st.index) & (st.index < int(target))
-            if st.kind in PROCESS_KINDS and bool(jumped.any()):
-                self.regions[st["region"]].finish_as_passed(jumped, st.params)
-        self.tracker.skip_to(mask, target)
+            if st.kind in PROCESS_KINDS and bool(jumped[:, st.index].any()):
+                self.regions[st["region"]].finish_as_passed(jumped[:, st.index], st.params)
         self.acc[mask] = 0
         self.timers[mask] = 0
         if int(target) < len(self.cfg.stages):

@@ -184,9 +184,10 @@ class StageTracker:
         self.since_prev_end[mask] = 0.0
         self.started[mask, cur[mask]] = False
 
-    def skip_to(self, mask: torch.Tensor, target: int) -> None:
+    def skip_to(self, mask: torch.Tensor, target: int) -> torch.Tensor:
         """Move envs ``mask`` from their current stage to ``target`` (0..S), marking the stages in
-        between as skipped (not done, not judged); clocks restart as after a stage end."""
+        between as skipped (not done, not judged); clocks restart as after a stage end. Returns
+        the (N, S) bool mask of the stages this call jumped over."""
         S = self.num_stages
         mask = mask & ~self.workflow_done
         idx = torch.arange(S, device=self.device).unsqueeze(0)
@@ -195,6 +196,7 @@ class StageTracker:
         self.stage = torch.where(mask, torch.full_like(self.stage, int(target)), self.stage)
         self.t_in_stage[mask] = 0.0
         self.since_prev_end[mask] = 0.0
+        return jumped
 
     def transition_failure_category(self) -> torch.Tensor:
         """(N, S) category codes of failed transitions (always STF), 0 where ok or pending."""
