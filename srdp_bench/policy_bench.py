@@ -182,8 +182,10 @@ def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | Non
                                           process_signals=PROCESS_SIGNALS)
     old_threads = torch.get_num_threads()
     try:
+        # a fresh network: the stored run's initialisation (``init_from``, a path on the machine that
+        # trained it) does not change the cost of a step
         over = dict(policy=policy_name, task=task, demos=(demo_path,), num_threads=threads, progress=False, out=None,
-                    export=None, resume=False)
+                    export=None, resume=False, init_from=None)
         if batch_size:
             over["batch_size"] = batch_size
         cfg = trainer.config_cls.from_dict(stored, **over)

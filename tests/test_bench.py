@@ -80,6 +80,18 @@ def test_training_throughput_runs_for_acp_on_synthetic_demos_of_the_tasks_sizes(
     assert out["data"] == "synthetic" and out["samples_per_s"] > 0 and out["config_from"] == "defaults"
 
 
+def test_training_throughput_of_a_shipped_checkpoint_that_was_initialised_from_another_run(tmp_path):
+    """srdp_coating.pt records ``init_from`` (a file of the machine that trained it): the bench times
+    a step from fresh weights instead of stopping on that missing file."""
+    from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
+
+    ck = default_checkpoint_path("srdp", "coating")
+    assert load_checkpoint(ck, policy="srdp")["meta"]["train_config"].get("init_from")
+    out = measure_train_throughput("srdp", "coating", ck, demos=tmp_path / "none.h5", steps=1, warmup=0,
+                                   threads=1, batch_size=4)
+    assert out["samples_per_s"] > 0 and out["config_from"] != "defaults"
+
+
 def test_full_comparison_projection_spans_the_experts_length_to_the_episode_cap(tmp_path, capsys):
     from srdp_bench.bench import main as bench_main
     from srdp_bench.comparison_time import project_comparison, render_measured
