@@ -116,7 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     for group in groups:
         res = subprocess.run([sys.executable, __file__, "--one-process", "--checkpoint", str(args.checkpoint),
                               "--chunks", str(args.chunks), "--variants", *group],
-                             capture_output=True, text=True, check=True)
+                             capture_output=True, text=True)
+        if res.returncode:
+            last = (res.stderr.strip().splitlines() or ["(no message)"])[-1]
+            print(f"denoiser_compile_probe: variants {' '.join(group)} failed: {last}", file=sys.stderr)
+            return 1
         rows = json.loads(res.stdout.strip().splitlines()[-1])
         ref = rows.get("frozen", {}).get("p50_ms")
         print("  " + "  |  ".join(f"{n} {r['p50_ms']:.1f} ms" + (f" ({r['p50_ms'] / ref:.2f}x frozen)" if ref else "")
