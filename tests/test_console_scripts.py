@@ -23,7 +23,7 @@ FLAGS = {
     "srdp-eval": "--policy", "srdp-train": "--demos", "srdp-demos": "--keep-failed",
     "srdp-leaderboard": "validate", "srdp-bench": "--skip-expert", "srdp-calibrate": "--task",
     "srdp-export": "lerobot", "srdp-tolerance": "--sigma-mm", "srdp-learning-curves": "training run folders",
-    "srdp-media": "--from-video", "srdp-fit": "--spindle-on",
+    "srdp-media": "--from-video", "srdp-fit": "--spindle-on", "srdp-stage-times": "leaderboard .rows.jsonl.gz",
 }
 ENV = {**os.environ, "COLUMNS": "200"}
 
