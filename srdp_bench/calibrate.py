@@ -72,6 +72,7 @@ DEFAULT_GRIDS = {
                   min_dose=1.2e6),
 }
 TASKS = tuple(DEFAULT_GRIDS)
+CALIBRATION_EPISODE_STEPS = 10_000   # a pass episode ends when its process stages are judged, long before
 
 
 def _overlaps_reserved(first: int, last: int) -> list[tuple[int, int]]:
@@ -112,6 +113,9 @@ class CalibrateConfig:
     """Run only the first N episodes of the plan (smoke runs; the file then says so)."""
     threads: int = 1
     """torch threads for the env (the env step is small tensor ops; one thread shares a machine best)."""
+    stage_time_limit: float = 60.0
+    """Time limit (s) of every stage in the calibration passes, instead of the task data's: the slow
+    grid points need up to 40 s in a stage, longer than the benchmark allows a policy."""
     quiet: bool = False
 
     def __post_init__(self):
@@ -133,6 +137,8 @@ class CalibrateConfig:
             raise ValueError(f"--min-dose must be >= 0, got {self.min_dose}")
         if self.repeats < 1:
             raise ValueError(f"--repeats must be >= 1, got {self.repeats}")
+        if not (math.isfinite(self.stage_time_limit) and self.stage_time_limit > 0):
+            raise ValueError(f"--stage-time-limit must be > 0 s, got {self.stage_time_limit}")
         if self.max_episodes is not None and self.max_episodes < 1:
             raise ValueError(f"--max-episodes must be >= 1, got {self.max_episodes}")
         if self.threads < 1:
@@ -322,7 +328,9 @@ def run_passes(cfg: CalibrateConfig, log=print) -> tuple[list[PassRecord], dict]
     from srdp_bench.tasks import TASK_ENV_IDS, make_expert
 
     torch.set_num_threads(cfg.threads)
-    env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none")
+    # no stage of a pass may end on the clock before the expert finishes it, nor the episode on its cap
+    env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none",
+                   stage_time_limit=cfg.stage_time_limit, max_episode_steps=CALIBRATION_EPISODE_STEPS)
     u = env.unwrapped
     proc = [st for st in u.cfg.stages if st.kind in ("polish", "chamfer")]
     names = [st.name for st in proc]
@@ -385,7 +393,7 @@ def run_passes(cfg: CalibrateConfig, log=print) -> tuple[list[PassRecord], dict]
                     + " | ".join(parts), flush=True)
         facts = dict(env_id=TASK_ENV_IDS[cfg.task], task_version=str(u.cfg.version), stages=names,
                      refs=(float(u.law.F_ref), float(u.law.omega_ref), float(u.law.v_ref)),
-                     max_episode_steps=int(u.cfg.max_episode_steps))
+                     max_episode_steps=CALIBRATION_EPISODE_STEPS)
     finally:
         env.close()
     return records, facts
@@ -450,7 +458,7 @@ def build_document(cfg: CalibrateConfig, records: Sequence[PassRecord], facts: d
             "stderr": fit.stderr, "stderr_cluster_by_episode": fit.stderr_cluster,
         },
         "grid": {"forces": list(cfg.forces), "rpms": list(cfg.rpms), "feeds": list(cfg.feeds),
-                 "repeats": cfg.repeats, "order": "(F, v, omega)"},
+                 "repeats": cfg.repeats, "order": "(F, v, omega)", "stage_time_limit_s": cfg.stage_time_limit},
         "exclusion": {
             "min_dose": cfg.min_dose,
             "rule": "planned out: F*omega/v < min_dose (not relaxed to equilibrium); after the pass: stage not "

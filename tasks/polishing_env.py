@@ -45,6 +45,8 @@ Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (b
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import gymnasium as gym
@@ -108,10 +110,17 @@ class PolishingTaskEnv(BaseEnv):
     WORKPIECE_POSE: str = ""   # key of the worked part's pose in the state observation (see state_layout)
 
     def __init__(self, *args, robot_uids=("srdp_panda_gripper", "srdp_panda_spindle"), task_file: str | None = None,
-                 **kwargs):
+                 stage_time_limit: float | None = None, **kwargs):
+        """``stage_time_limit``: one time limit (s) for every stage instead of the task data's, for runs
+        that are not benchmark episodes (the process calibration's slow grid passes); None: the task's."""
         if not isinstance(robot_uids, tuple) or len(robot_uids) != 2:
             raise ValueError(f"robot_uids must be a tuple of two robot uids, got {robot_uids!r}")
         self.cfg: TaskConfig = load_task_config(task_file or self.task_file)
+        if stage_time_limit is not None:
+            if not stage_time_limit > 0:
+                raise ValueError(f"stage_time_limit must be > 0 s, got {stage_time_limit!r}")
+            self.cfg = dataclasses.replace(self.cfg, stages=tuple(
+                dataclasses.replace(st, time_limit=float(stage_time_limit)) for st in self.cfg.stages))
         self.stage_names = self.cfg.stage_names
         flags = tuple(dict.fromkeys(SHARED_FLAGS + self.TASK_FLAGS))
         self.flag_names = ("out_of_order", "not_started", "timeout") + flags

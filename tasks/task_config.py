@@ -1,7 +1,16 @@
-"""Typed view of a task's data file (``tasks/data/<task>.toml``): layout, process law, stage table."""
+"""Typed view of a task's data file (``tasks/data/<task>.toml``): layout, process law, stage table.
+
+Stage time limits come from the scripted expert's durations: each stage records
+``expert_longest_s``, the longest time the expert spent on the stage's clock over the seeds named
+in ``[stage_timeouts]`` (measured with ``srdp-stage-times``, docs/evaluation.md), and its
+``time_limit`` is ``max(min_s, factor * expert_longest_s)`` rounded up to a whole control step.
+``max_episode_steps`` must leave room for every stage to run to its transition and time limits,
+so that the cap never ends an episode before its last stage is judged.
+"""
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,6 +85,36 @@ class TaskConfig:
         return self.sections[section]
 
 
+@dataclass(frozen=True)
+class StageTimeouts:
+    """``[stage_timeouts]``: a stage's limit is ``max(min_s, factor * expert_longest_s)``."""
+
+    factor: float
+    min_s: float
+    expert_seeds: str
+
+    def __post_init__(self):
+        if not self.factor >= 1.0 or not self.min_s > 0:
+            raise ValueError(f"[stage_timeouts] needs factor >= 1 and min_s > 0, got {self.factor}, {self.min_s}")
+
+    def limit(self, expert_longest_s: float, control_freq: int) -> float:
+        """The stage time limit (s), rounded up to a whole control step."""
+        return math.ceil(round(max(self.min_s, self.factor * expert_longest_s) * control_freq, 6)) / control_freq
+
+
+def _stage_limit(path: Path, row: dict, timeouts: StageTimeouts, control_freq: int) -> float:
+    name = row.get("name")
+    if "time_limit" in row:
+        raise ValueError(f"{path}: stage {name!r} sets time_limit; it is derived from the stage's "
+                         f"expert_longest_s and [stage_timeouts]")
+    longest = row.pop("expert_longest_s", None)
+    if not isinstance(longest, (int, float)) or longest <= 0:
+        raise ValueError(f"{path}: stage {name!r} needs expert_longest_s > 0 (s), the scripted expert's longest "
+                         f"time in the stage (srdp-stage-times)")
+    row["expert_longest_s"] = float(longest)
+    return timeouts.limit(float(longest), control_freq)
+
+
 def load_task_config(name_or_path: str | Path) -> TaskConfig:
     """Load ``tasks/data/<name>.toml`` (or a path); raises with the file name on any problem."""
     path = Path(name_or_path)
@@ -89,11 +128,15 @@ def load_task_config(name_or_path: str | Path) -> TaskConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from exc
     try:
+        try:
+            timeouts = StageTimeouts(**raw["stage_timeouts"])
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
         stages = []
         for i, row in enumerate(raw.pop("stage")):
             row = dict(row)
-            stages.append(StageSpec(index=i, name=row.pop("name"), kind=row.pop("kind"),
-                                    time_limit=float(row.pop("time_limit")),
+            limit = _stage_limit(path, row, timeouts, int(raw["control_freq"]))
+            stages.append(StageSpec(index=i, name=row.pop("name"), kind=row.pop("kind"), time_limit=limit,
                                     transition_limit=float(row.pop("transition_limit")), params=row))
         rules = tuple((r["signal"], r["category"]) for r in raw.pop("failure_rule"))
         bad = [c for _, c in rules if c not in FAILURE_CATEGORIES]
@@ -102,4 +145,16 @@ def load_task_config(name_or_path: str | Path) -> TaskConfig:
         scalars = {k: raw.pop(k) for k in ("version", "control_freq", "sim_freq", "max_episode_steps")}
     except (KeyError, TypeError) as exc:
         raise ValueError(f"{path}: malformed task file ({exc!r})") from exc
+    worst = worst_case_steps(stages, scalars["control_freq"])
+    if scalars["max_episode_steps"] < worst:
+        raise ValueError(f"{path}: max_episode_steps = {scalars['max_episode_steps']} would end an episode before "
+                         f"its last stage is judged; the stages' transition and time limits need up to {worst}")
     return TaskConfig(path=path, stages=tuple(stages), failure_rules=rules, sections=raw, **scalars)
+
+
+def worst_case_steps(stages: tuple[StageSpec, ...] | list[StageSpec], control_freq: int) -> int:
+    """Control steps an episode needs at most for every stage to be judged: each stage's time limit,
+    and each later stage's transition limit (the wait before the harness prompts it), plus one step
+    per stage for the step that ends it."""
+    seconds = sum(s.time_limit for s in stages) + sum(s.transition_limit for s in stages[1:])
+    return math.ceil(round(seconds * control_freq, 6)) + len(stages)

@@ -164,7 +164,7 @@ def test_real_env_prompting_after_a_failed_transition(coating):
     pol = make_policy("test-hold", coating, "coating")
     (r,) = evaluate_policy(pol, "coating", [907], env=coating, policy_name="test-hold")
     names = coating.unwrapped.stage_names
-    # holding still: stabilisation times out (12 s), the square-hole transition is not started
+    # holding still: stabilisation times out (8 s), the square-hole transition is not started
     # within 8 s, the harness prompts its entry state, the episode truncates at 420 steps
     assert r["status"] == "ok" and r["truncated"] and r["steps"] == 420
     assert r["prompt_reason"] == {names[1]: "failed_transition"} and pol.prompts == [1]
