@@ -72,7 +72,7 @@ DEFAULT_GRIDS = {
                   min_dose=1.2e6),
 }
 TASKS = tuple(DEFAULT_GRIDS)
-CALIBRATION_EPISODE_STEPS = 10_000   # a pass episode ends when its process stages are judged, long before
+CALIBRATION_EPISODE_STEPS = 10_000   # cap of a pass episode; it ends when its process stages are judged, far sooner
 
 
 def _overlaps_reserved(first: int, last: int) -> list[tuple[int, int]]:

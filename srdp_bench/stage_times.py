@@ -1,19 +1,20 @@
 """``python -m srdp_bench.stage_times ROWS [ROWS ...]``: how long each stage took, against its time limit.
 
-A stage's clock (the one its ``time_limit`` in the task data file bounds) starts when the previous
+A stage's clock (the one its time limit, from the task data file, bounds) starts when the previous
 stage ends, restarts when the harness prompts the stage after a failed transition, and stops when
 the stage ends. :func:`stage_clock` reads that time back from a result row: the previous stage's
 ``end_step`` (0 for the first stage, and for a stage the harness skipped to), or the step at which
 the failed transition was judged and the prompt came (``transitions[stage].step``), up to the
 stage's own ``end_step``.
 
-The command prints, per task, policy and stage: how many episodes judged the stage, how many passed
-it, the longest and median time of the passes, how many ended on the time limit, the limit, and
-(when the rows hold the scripted expert's) the longest pass as a multiple of the expert's longest.
+The command prints, per task data version, policy and stage: how many episodes judged the stage,
+how many passed it, the longest and median time of the passes, how many ended on the time limit,
+the limit, and (when the rows hold the scripted expert's) the longest pass as a multiple of the
+expert's longest.
 That is the measurement a stage time limit is set from (docs/evaluation.md, "Stage time limits").
 ``ROWS`` is an eval ``--out`` folder (searched for ``episodes.jsonl`` and the shard files of a run
-still going), an ``episodes.jsonl`` file,
-or a leaderboard rows file (``leaderboard/runs/<id>.rows.jsonl.gz``).
+still going), an ``episodes.jsonl`` file, or a leaderboard rows file
+(``leaderboard/runs/<id>.rows.jsonl.gz``).
 """
 
 from __future__ import annotations
@@ -76,7 +77,10 @@ def load_rows(source: Path) -> list[dict]:
             rows = [json.loads(line) for line in lines if line.strip()]
         except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise RowsFileError(f"{source}: not a gzipped rows file ({exc})") from None
-        return sort_rows(dedupe(rows)[0])
+        try:
+            return sort_rows(dedupe(rows)[0])
+        except (KeyError, TypeError, ValueError):
+            raise RowsFileError(f"{source}: a row lacks task/group/trial/seed") from None
     return sort_rows(dedupe(read_rows(source))[0])
 
 

@@ -46,7 +46,6 @@ Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (b
 from __future__ import annotations
 
 import dataclasses
-
 import math
 
 import gymnasium as gym

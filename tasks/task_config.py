@@ -107,11 +107,11 @@ def _stage_limit(path: Path, row: dict, timeouts: StageTimeouts, control_freq: i
     if "time_limit" in row:
         raise ValueError(f"{path}: stage {name!r} sets time_limit; it is derived from the stage's "
                          f"expert_longest_s and [stage_timeouts]")
-    longest = row.pop("expert_longest_s", None)
-    if not isinstance(longest, (int, float)) or longest <= 0:
+    longest = row.get("expert_longest_s")
+    if isinstance(longest, bool) or not isinstance(longest, (int, float)) or longest <= 0:
         raise ValueError(f"{path}: stage {name!r} needs expert_longest_s > 0 (s), the scripted expert's longest "
                          f"time in the stage (srdp-stage-times)")
-    row["expert_longest_s"] = float(longest)
+    row["expert_longest_s"] = float(longest)     # kept in the stage's params
     return timeouts.limit(float(longest), control_freq)
 
 
