@@ -20,7 +20,6 @@ still going), an ``episodes.jsonl`` file, or a leaderboard rows file
 from __future__ import annotations
 
 import gzip
-import json
 import statistics
 import sys
 from dataclasses import dataclass
@@ -72,11 +71,14 @@ def load_rows(source: Path) -> list[dict]:
     if not source.is_file():
         raise FileNotFoundError(f"{source}: no such file or folder")
     if source.name.endswith(".gz"):
+        from srdp_bench.leaderboard import LeaderboardError, parse_rows_text
+
         try:
-            lines = gzip.decompress(source.read_bytes()).decode().splitlines()
-            rows = [json.loads(line) for line in lines if line.strip()]
-        except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            rows = parse_rows_text(gzip.decompress(source.read_bytes()), str(source))
+        except (OSError, EOFError, UnicodeDecodeError) as exc:
             raise RowsFileError(f"{source}: not a gzipped rows file ({exc})") from None
+        except LeaderboardError as exc:
+            raise RowsFileError(str(exc)) from None
         try:
             return sort_rows(dedupe(rows)[0])
         except (KeyError, TypeError, ValueError):
@@ -84,19 +86,18 @@ def load_rows(source: Path) -> list[dict]:
     return sort_rows(dedupe(read_rows(source))[0])
 
 
-def _limit_steps(task_version: str, stage: str) -> int | None:
-    """The installed task data file's time limit of ``stage`` in control steps; None where that file is
-    not of ``task_version`` (e.g. ``coating-1.2``) or has no such stage."""
+def _installed_limits(task_version: str) -> dict[str, int]:
+    """Each stage's time limit in control steps from the installed task data file; {} where that
+    file is not of ``task_version`` (e.g. ``coating-1.2``)."""
     from srdp_bench.tasks.task_config import load_task_config
 
     try:
         cfg = load_task_config(task_version.rsplit("-", 1)[0])
     except (FileNotFoundError, ValueError):
-        return None
-    spec = next((s for s in cfg.stages if s.name == stage), None)
-    if cfg.version != task_version or spec is None:
-        return None
-    return round(spec.time_limit * cfg.control_freq)
+        return {}
+    if cfg.version != task_version:
+        return {}
+    return {s.name: round(s.time_limit * cfg.control_freq) for s in cfg.stages}
 
 
 def table(rows: list[dict]) -> str:
@@ -115,6 +116,7 @@ def table(rows: list[dict]) -> str:
                       for name, clocks in per.items()}
     out = []
     for version in sorted({v for v, _ in groups}):
+        limits = _installed_limits(version)
         out += [f"{version} (control steps; limit: the installed task data file's, where it is this version)", "",
                 "| policy | stage | judged | passed | longest pass | median pass | timed out | limit | "
                 "longest pass / expert's longest |", "|---|---|---|---|---|---|---|---|---|"]
@@ -125,7 +127,7 @@ def table(rows: list[dict]) -> str:
                 passes = [c.steps for c in clocks if c.success]
                 ref = expert_longest.get((version, name))
                 ratio = f"{max(passes) / ref:.2f}" if passes and ref else ""
-                limit = _limit_steps(version, name)
+                limit = limits.get(name)
                 out.append(f"| {policy} | {name} | {len(clocks)} | {len(passes)} | {max(passes) if passes else ''} | "
                            f"{round(statistics.median(passes)) if passes else ''} | "
                            f"{sum(c.timed_out for c in clocks)} | {'' if limit is None else limit} | {ratio} |")

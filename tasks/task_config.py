@@ -99,7 +99,7 @@ class StageTimeouts:
 
     def limit(self, expert_longest_s: float, control_freq: int) -> float:
         """The stage time limit (s), rounded up to a whole control step."""
-        return math.ceil(round(max(self.min_s, self.factor * expert_longest_s) * control_freq, 6)) / control_freq
+        return _whole_steps(max(self.min_s, self.factor * expert_longest_s), control_freq) / control_freq
 
 
 def _stage_limit(path: Path, row: dict, timeouts: StageTimeouts, control_freq: int) -> float:
@@ -157,4 +157,9 @@ def worst_case_steps(stages: tuple[StageSpec, ...] | list[StageSpec], control_fr
     and each later stage's transition limit (the wait before the harness prompts it), plus one step
     per stage for the step that ends it."""
     seconds = sum(s.time_limit for s in stages) + sum(s.transition_limit for s in stages[1:])
-    return math.ceil(round(seconds * control_freq, 6)) + len(stages)
+    return _whole_steps(seconds, control_freq) + len(stages)
+
+
+def _whole_steps(seconds: float, control_freq: int) -> int:
+    """Control steps covering ``seconds``, rounded up (after rounding off float noise: 8.1 s is 162)."""
+    return math.ceil(round(seconds * control_freq, 6))
