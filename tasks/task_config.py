@@ -153,10 +153,11 @@ def load_task_config(name_or_path: str | Path) -> TaskConfig:
 
 
 def worst_case_steps(stages: tuple[StageSpec, ...] | list[StageSpec], control_freq: int) -> int:
-    """Control steps an episode needs at most for every stage to be judged: each stage's time limit,
-    and each later stage's transition limit (the wait before the harness prompts it), plus one step
-    per stage for the step that ends it."""
-    seconds = sum(s.time_limit for s in stages) + sum(s.transition_limit for s in stages[1:])
+    """Control steps an episode needs at most for every one of ``stages`` to be judged: each stage's
+    time limit, and the transition limit of each stage after the task's first (the wait before the
+    harness prompts it), plus one step per stage for the step that ends it. ``stages`` may be a
+    subset of the task's (a protocol's simplified workflow: the stages it jumps over take no steps)."""
+    seconds = sum(s.time_limit for s in stages) + sum(s.transition_limit for s in stages if s.index > 0)
     return _whole_steps(seconds, control_freq) + len(stages)
 
 

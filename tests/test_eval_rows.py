@@ -1,6 +1,7 @@
 """Result rows on disk (atomic append, torn tails, corruption, merge) and the protocol file."""
 
 import json
+import warnings
 
 import pytest
 
@@ -89,6 +90,36 @@ def test_shipped_protocols():
     assert paper.tasks["coating"].workflow is None
     with pytest.raises(P.ProtocolError, match="unknown protocol 'nope'; valid: .*ablation.*paper"):
         P.load_protocol("nope")
+
+
+def test_shipped_protocols_leave_every_workflow_stage_room_to_be_judged(recwarn):
+    for name in ("paper", "ablation"):
+        proto = P.load_protocol(name)
+        for task, tp in proto.tasks.items():
+            worst = P.workflow_worst_case_steps(task, tp.workflow)
+            assert worst is not None and (tp.max_episode_steps or worst) >= worst, (name, task)
+    assert not [w for w in recwarn.list if issubclass(w.category, P.ProtocolWarning)]
+
+
+def test_a_step_cap_short_of_the_workflow_warns_and_an_unknown_stage_is_refused(tmp_path):
+    f = tmp_path / "p.toml"
+    body = ('version = "x"\n[protocol.a]\ngroups = 1\ntrials = 1\n[protocol.a.task.coating]\n'
+            'seeds = [[1]]\nworkflow = {wf}\nmax_episode_steps = {cap}\n')
+    wf = '["auxiliary_stabilisation", "circular_hole_polishing"]'
+    worst = P.workflow_worst_case_steps("coating", ("auxiliary_stabilisation", "circular_hole_polishing"))
+    assert worst < P.workflow_worst_case_steps("coating", None)
+    f.write_text(body.format(wf=wf, cap=worst))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", P.ProtocolWarning)
+        assert P.load_protocol("a", f).tasks["coating"].max_episode_steps == worst
+    f.write_text(body.format(wf=wf, cap=worst - 1))
+    with pytest.warns(P.ProtocolWarning, match=rf"p\.toml: protocol 'a' task 'coating': max_episode_steps = "
+                                               rf"{worst - 1} can end an episode .* up to {worst}"):
+        P.load_protocol("a", f)
+    f.write_text(body.format(wf='["auxiliary_stabilisation", "buffing"]', cap=worst))
+    with pytest.raises(P.ProtocolError, match=r"p\.toml: protocol 'a' workflow: task 'coating' has no stage "
+                                              r"'buffing'; valid: auxiliary_stabilisation, square_hole_polishing"):
+        P.load_protocol("a", f)
 
 
 def test_episodes_quick_seed_override_and_shards():

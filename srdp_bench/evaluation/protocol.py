@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import re
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,11 @@ QUICK_TRIALS = 2
 
 class ProtocolError(ValueError):
     """A protocol file or name that cannot be used; the message says which and lists valid names."""
+
+
+class ProtocolWarning(UserWarning):
+    """A protocol that loads but cannot measure everything it names (a step cap that ends episodes
+    before their last workflow stage can be judged)."""
 
 
 @dataclass(frozen=True)
@@ -122,12 +128,47 @@ def load_protocol(name: str, path: Path | str | None = None) -> Protocol:
             wf = t.get("workflow")
             tasks[task] = TaskProtocol(seeds=seeds, workflow=tuple(wf) if wf is not None else None,
                                        max_episode_steps=int(t["max_episode_steps"]) if "max_episode_steps" in t else None)
+            _check_task(path, name, task, tasks[task])
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ProtocolError):
             raise
         raise ProtocolError(f"{path}: protocol {name!r} is malformed ({exc!r})") from exc
     return Protocol(name=name, version=version, description=str(p.get("description", "")), groups=groups,
                     trials=trials, tasks=tasks, path=path)
+
+
+def workflow_worst_case_steps(task: str, workflow: tuple[str, ...] | None) -> int | None:
+    """Control steps an episode of ``task`` needs at most for every stage of ``workflow`` (None: all
+    of the task's) to be judged (``tasks.task_config.worst_case_steps``); None for a task that has no
+    task file. An unknown stage name raises :class:`ProtocolError` listing the task's stages."""
+    from srdp_bench.tasks.task_config import DATA_DIR, load_task_config, worst_case_steps
+
+    if not (DATA_DIR / f"{task}.toml").is_file():
+        return None
+    cfg = load_task_config(task)
+    by_name = {s.name: s for s in cfg.stages}
+    names = list(workflow) if workflow is not None else list(by_name)
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise ProtocolError(f"task {task!r} has no stage {', '.join(map(repr, unknown))}; "
+                            f"valid: {', '.join(by_name)}")
+    return worst_case_steps([by_name[n] for n in names], cfg.control_freq)
+
+
+def _check_task(path: Path, name: str, task: str, tp: TaskProtocol) -> None:
+    """Refuse a workflow stage the task does not have, and warn (:class:`ProtocolWarning`) when the
+    protocol's ``max_episode_steps`` would truncate an episode before its last workflow stage is
+    judged: a short cap is legitimate for a smoke run, but its rows count the unjudged stages as failed."""
+    if tp.max_episode_steps is None and tp.workflow is None:
+        return
+    try:
+        worst = workflow_worst_case_steps(task, tp.workflow)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{path}: protocol {name!r} workflow: {exc}") from None
+    if worst is not None and tp.max_episode_steps is not None and tp.max_episode_steps < worst:
+        warnings.warn(f"{path}: protocol {name!r} task {task!r}: max_episode_steps = {tp.max_episode_steps} can end an "
+                      f"episode before its last stage is judged (its stages' transition and time limits need up "
+                      f"to {worst})", ProtocolWarning, stacklevel=4)
 
 
 _SHARD = re.compile(r"^\s*(\d+)\s*/\s*(\d+)\s*$")
