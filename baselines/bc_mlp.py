@@ -124,7 +124,8 @@ def load_checkpoint(path: Path | str) -> dict:
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a corrupt file
         raise PolicyLoadError(f"bc-mlp checkpoint {path} cannot be read: {type(exc).__name__}: {exc}") from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise PolicyLoadError(f"{path} is not a bc-mlp checkpoint (format {ck.get('format') if isinstance(ck, dict) else None!r})")
+        fmt = ck.get("format") if isinstance(ck, dict) else None
+        raise PolicyLoadError(f"{path} is not a bc-mlp checkpoint (format {fmt!r})")
     if ck.get("format_version") != FORMAT_VERSION:
         raise PolicyLoadError(f"bc-mlp checkpoint {path} has format version {ck.get('format_version')}, "
                               f"this code reads {FORMAT_VERSION}")

@@ -169,7 +169,8 @@ def latency_stage(cfg: "BenchConfig") -> str | None:
 
 def latency_ratios(policies: dict[str, dict]) -> dict[str, float]:
     """p50 chunk latency of every non-DP chunked policy over DP's with the same sampling backend, when
-    DP was measured in the same run (keys ``name`` or ``name@backend``, as :func:`srdp_bench.policy_bench.latency_key` makes them)."""
+    DP was measured in the same run (keys ``name`` or ``name@backend``, as
+    :func:`srdp_bench.policy_bench.latency_key` makes them)."""
     out = {}
     for key, r in policies.items():
         name, sep, backend = key.partition("@")

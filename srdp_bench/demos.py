@@ -21,8 +21,9 @@ The JSON's ``env_info.env_id`` is module-qualified (``srdp_bench.tasks:CoatingPo
 ``python -m mani_skill.trajectory.replay_trajectory --traj-path DIR/<task>_expert.h5 --use-env-states``
 finds the env. The ``.h5`` carries the same id and the task version as root attributes
 (``env_id``, ``task_version``), so the file names its task without the JSON beside it (training
-refuses a demo file whose task it cannot establish). Episode seeds are ``seed, seed+1, ...``; by default only successful episodes are
-kept, until ``n`` are saved (at most ``max_attempts`` episodes). The same seed gives the same files.
+refuses a demo file whose task it cannot establish). Episode seeds are ``seed, seed+1, ...``; by
+default only successful episodes are kept, until ``n`` are saved (at most ``max_attempts``
+episodes). The same seed gives the same files.
 Both files appear only when the run finishes (written under a temporary name, then renamed).
 
 ``--noise-mm SIGMA`` records noise-injected demonstrations (DART; Laskey et al., 2017): the expert's

@@ -287,7 +287,8 @@ def build_record(run_path: Path, *, run_id: str | None = None, command: str | No
     for key in ("policy", "protocol", "protocol_version", "prompting", "seeds"):
         vals = {json.dumps(m.get(key)) for m in mans}
         if len(vals) > 1:
-            raise LeaderboardError(f"{run_path}: its task runs differ in {key!r} ({', '.join(sorted(vals))}); add them one by one")
+            raise LeaderboardError(f"{run_path}: its task runs differ in {key!r} ({', '.join(sorted(vals))}); "
+                                   "add them one by one")
     tasks = [m["task"] for m in mans]
     if len(set(tasks)) != len(tasks):
         raise LeaderboardError(f"{run_path}: two run directories for one task ({tasks})")
@@ -571,11 +572,13 @@ def _check_against_rows(rec: dict, file: str, runs_dir: Path) -> list[Problem]:
     sha = PV.sha256_bytes(text)
     if sha != rec["rows"]["sha256"]:
         return probs + [Problem(file, "rows.sha256", f"rows file {rows_file} has SHA-256 {sha}, the record says "
-                                                     f"{rec['rows']['sha256']}: the rows were changed (tampered) after the run was added")]
+                                                     f"{rec['rows']['sha256']}: the rows were changed (tampered) "
+                                                     "after the run was added")]
     try:
         rows = parse_rows_text(text, str(rows_file))
         if rows_text(rows) != text:
-            probs.append(Problem(file, "rows.file", f"rows file {rows_file} is not in canonical form (protocol order, compact JSON)"))
+            probs.append(Problem(file, "rows.file",
+                                 f"rows file {rows_file} is not in canonical form (protocol order, compact JSON)"))
         der = derive(rows, str(rows_file))
     except (LeaderboardError, KeyError, TypeError, ValueError) as exc:
         return probs + [Problem(file, "rows.file", f"cannot recompute the results from {rows_file}: {exc}")]

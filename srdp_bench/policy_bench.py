@@ -102,7 +102,8 @@ class _ChunkTimer:
 
     def result(self, task: str, checkpoint: Path | None, stage: str | None, threads: int, warmup: int) -> dict[str, Any]:
         cfg = getattr(self.policy, "cfg", None)
-        out = {"policy": self.name, "sampling": self.backend, "task": task, "checkpoint": str(checkpoint) if checkpoint else "default",
+        out = {"policy": self.name, "sampling": self.backend, "task": task,
+               "checkpoint": str(checkpoint) if checkpoint else "default",
                "stage": stage, "threads": threads, "warmup_chunks": warmup, "env_steps": self.steps,
                **_stats_ms(self.chunks), "per_step_ms": 1e3 * statistics.fmean(self.acts), "chunk_s": self.chunks,
                "parts": {k: _stats_ms(v) for k, v in self.parts.items()}}

@@ -31,7 +31,7 @@ class ArmIK:
             return q[:, self.arm_idx] if out is None else out
         k = self.kin
         q0 = q[:, k.pmodel_active_joint_indices].cpu().numpy()[0]
-        result, self.last_success, self.last_error = k.pmodel.compute_inverse_kinematics(k.end_link_idx, target_at_base.sp, initial_qpos=q0,
-                                                           active_qmask=k.qmask, max_iterations=40)
+        result, self.last_success, self.last_error = k.pmodel.compute_inverse_kinematics(
+            k.end_link_idx, target_at_base.sp, initial_qpos=q0, active_qmask=k.qmask, max_iterations=40)
         return torch.as_tensor(result[k.pmodel_controlled_joint_indices], dtype=torch.float32,
                                device=q.device).unsqueeze(0)

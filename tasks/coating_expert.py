@@ -144,7 +144,6 @@ class CoatingExpert(ScriptedExpert):
 
     def _act_one(self, i: int) -> torch.Tensor:
         env, plan, dt = self.env, self.plans[i], self.dt
-        s = plan.style
         a = torch.zeros(ACTION_DIM)
         a[SL_R_LEFT] = self._left_down_rotvec
         left_tcp = env.left.tcp.pose.p[i].cpu()

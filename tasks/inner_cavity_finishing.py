@@ -31,7 +31,8 @@ Action: the coating task's flat Box (18,) (``tasks/process_controller.py``):
 the measured normal contact force, the tool mode, ``support_force`` and ``surface_finish`` (the
 chamfer's and the boss's processed fraction per sector; see ``PolishingTaskEnv._get_obs_extra``),
 the section pose and the fixture cradle pose. No stage label and no roughness. The pad press and
-the spindle head work as in the coating task (joint-impedance press, active contact flange). Info: as the coating task (stage results, process signals,
+the spindle head work as in the coating task (joint-impedance press, active contact flange).
+Info: as the coating task (stage results, process signals,
 ``ra_points_chamfer`` / ``ra_points_boss`` um, ``coverage_*``), plus ``chamfer_width_mm`` (N, 10)
 at the measurement locations, ``burr_max`` um, ``wall_contact`` (this step), ``wall_collision_steps``
 (episode), ``transport_error`` m and ``transport_yaw_error`` rad of the section against the fixture.

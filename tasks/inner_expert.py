@@ -195,7 +195,7 @@ class InnerExpert(ScriptedExpert):
         return self._sec_point(i, [0.0, y, z])
 
     def _transport(self, i: int, a: torch.Tensor) -> None:
-        env, plan, s = self.env, self.plans[i], self.plans[i].style
+        env, plan = self.env, self.plans[i]
         sec = env.cfg["section"]
         left_tcp = env.left.tcp.pose.p[i].cpu()
         right = env.controller.ref_pos[i, 1].cpu()

@@ -214,7 +214,8 @@ class RimChamferGeometry:
         return torch.cat([self.centers[k] + t.unsqueeze(-1) * self.directions[k] for k in range(4)], dim=0)
 
     def point(self, edge: int, t: float, height: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
-        """Point (1, 3) on bevel ``edge`` at along-edge coordinate t (m), lifted ``height`` along its normal, and the normal (1, 3)."""
+        """Point (1, 3) on bevel ``edge`` at along-edge coordinate t (m), lifted ``height`` along its
+        normal, and the normal (1, 3)."""
         n = self.normals[edge]
         return (self.centers[edge] + t * self.directions[edge] + height * n).unsqueeze(0), n.unsqueeze(0)
 

@@ -87,7 +87,8 @@ def test_missing_corrupt_and_foreign_checkpoints_raise_policy_load_error_naming_
     missing = tmp_path / "nope.pt"
     with pytest.raises(PolicyLoadError, match=f"checkpoint {missing} does not exist"):
         make_policy("bc-mlp", env, "toy", missing)
-    with pytest.raises(PolicyLoadError, match=r"no shipped bc-mlp checkpoint for task 'nosuchtask': looked for .*bc-mlp_nosuchtask\.pt"):
+    with pytest.raises(PolicyLoadError,
+                       match=r"no shipped bc-mlp checkpoint for task 'nosuchtask': looked for .*bc-mlp_nosuchtask\.pt"):
         make_policy("bc-mlp", env, "nosuchtask", None)
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"\x80\x02 this is not a checkpoint")

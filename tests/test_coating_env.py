@@ -1,7 +1,6 @@
 """Behaviour of CoatingPolishing-v1 that users rely on (physics on the CPU backend)."""
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
@@ -45,7 +44,6 @@ def test_same_seed_same_initial_state_different_seed_differs(env):
     flat = lambda s: torch.cat([v.flatten() for v in _leaves(s)])
     assert torch.equal(flat(s1), flat(s2))
     assert not torch.equal(flat(s1), flat(s3))
-    u = env.unwrapped
     assert not torch.equal(s1["task"]["law_params"], s3["task"]["law_params"])
 
 

@@ -113,7 +113,6 @@ def test_spindle_in_the_cavity_wall_is_reported_as_a_wall_collision(env):
     u.tracker.stage[:] = 2      # chamfer refinement (a process stage)
     sec = u.cfg["section"]
     inner = u.to_world(torch.tensor([[0.0, sec["opening_half"] - 0.004, sec["wall_top"] - 0.03]]))
-    from srdp_bench.tasks.polishing_env import frame_with_z
     a = _hold_action(u)
     a[0, 3:6] = inner[0]        # drive the disc sideways into the +y wall below the rim
     seen = False

@@ -169,8 +169,8 @@ class DiffusionModel(nn.Module):
 
         return denoise(eps_fn, self.scheduler, shape, noise=noise, generator=generator,
                        num_inference_steps=num_inference_steps or self.cfg.num_inference_steps,
-                       method=method or self.cfg.sampler, eta=self.cfg.eta if eta is None else eta, guide=guide, project=project, k_c=k_c,
-                       device=cond.device, dtype=cond.dtype)
+                       method=method or self.cfg.sampler, eta=self.cfg.eta if eta is None else eta, guide=guide,
+                       project=project, k_c=k_c, device=cond.device, dtype=cond.dtype)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

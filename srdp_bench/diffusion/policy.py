@@ -2,8 +2,9 @@
 
 ``act(obs)``: push ``obs`` into the history; when the action queue is empty, normalise the last
 ``To`` observations, sample a chunk of ``Tp`` normalised (encoded) actions, unnormalise, decode to
-the env's action layout (:mod:`.codec`), queue the first ``Ta``; pop one. ``reset(seed)`` clears history and queue and reseeds the sampling generator, so an
-episode's actions are a function of its observations and the seed.
+the env's action layout (:mod:`.codec`), queue the first ``Ta``; pop one. ``reset(seed)`` clears
+history and queue and reseeds the sampling generator, so an episode's actions are a function of
+its observations and the seed.
 
 Methods on the core subclass :class:`DiffusionPolicy` and override :meth:`build_model` (their module)
 and :meth:`sample_chunk` (extra conditioning, guidance/projection hooks).

@@ -173,7 +173,8 @@ def run_tables(s: dict) -> str:
             f"({s.get('task_version')}); {s['episodes']} episodes in {s['groups']} group(s)"
             + (f", {len(s['errors'])} of them error row(s), counted as failures of every stage they did not finish"
                if s["errors"] else "")
-            + (f"; {s['retried']} episode(s) run again after an error row (--resume) or a lost Ray actor" if s.get("retried") else "")
+            + (f"; {s['retried']} episode(s) run again after an error row (--resume) or a lost Ray actor"
+               if s.get("retried") else "")
             + (f"; checkpoint `{s['checkpoint']}`" if s.get("checkpoint") else "")
             + (f"; workflow skips {', '.join(s['skipped'])}" if s.get("skipped") else "") + ".")
     parts = [head, "### Per-stage success and transition success (mean ± std over groups)",

@@ -843,8 +843,9 @@ class _QP:
         active set. With the "daqp" backend the hard problem goes to DAQP (dense dual active-set:
         exact on its active rows, with OSQP's sign convention for the duals); an infeasible verdict
         from it is final, any other failure (cycling, iteration limit) falls to OSQP. OSQP,
-        warm-started, answers the slack problem (and, with the "osqp" backend, every QP); there only the rate rows (``u`` and the matrix) change between the QPs of a chunk
-        once OSQP has seen it (``synced``), and only they are sent."""
+        warm-started, answers the slack problem (and, with the "osqp" backend, every QP); there only
+        the rate rows (``u`` and the matrix) change between the QPs of a chunk once OSQP has seen it
+        (``synced``), and only they are sent."""
         if self.cfg.backend == "qpsolvers":
             return self._solve_qpsolvers(q, vals, l, u, warm)
         if not self.soft and self.cfg.backend == "daqp":
