@@ -48,15 +48,16 @@ from srdp_bench.diffusion.codec import axis_angle_to_matrix
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.policies import PolicyLoadError, register_policy
+from srdp_bench.tasks.task_spec import ACTION_LAYOUT
 from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
 
 NAME = "acp"
-ENV_ACTION_DIM = 18
-ACP_ACTION_DIM = 21
-SL_P_REF, SL_R_REF = slice(3, 6), slice(9, 12)   # the polishing (right) arm's reference pose
-I_FORCE = 14                                     # env action: F (N)
-I_STIFFNESS = 14                                 # ACP action: k (N/m)
-SL_P_VIRTUAL = slice(18, 21)                     # ACP action: p_v (m)
+ENV_ACTION_DIM = ACTION_LAYOUT.dim                  # the env's flat action (the task's published layout)
+ACP_ACTION_DIM = ENV_ACTION_DIM + 3
+SL_P_REF, SL_R_REF = ACTION_LAYOUT.p_right, ACTION_LAYOUT.r_right   # the polishing (right) arm's reference pose
+I_FORCE = ACTION_LAYOUT.force                       # env action: F (N)
+I_STIFFNESS = I_FORCE                               # ACP action: k (N/m), in F's slot
+SL_P_VIRTUAL = slice(ENV_ACTION_DIM, ACP_ACTION_DIM)   # ACP action: p_v (m)
 FORCE_SIGNAL = "force"                           # the demos' measured normal force (N)
 DEFAULT_FORCE_MAX = 40.0                         # N, tasks/data/*.toml [action] force_max
 

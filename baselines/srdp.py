@@ -67,7 +67,7 @@ from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInfer
 from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
 
 NAME = "srdp"
-ENV_LAYOUT = ActionLayout()  # env action: omega 12, v 13, F 14
+ENV_LAYOUT = ActionLayout()  # the env action's F, v, omega (the task's published layout)
 ABLATIONS: dict[str, dict[str, bool]] = {
     "srdp": dict(stage=True, roughness=True, feasibility=True),
     "srdp-no-stage": dict(stage=False, roughness=True, feasibility=True),

@@ -162,9 +162,9 @@ def latency_stage(cfg: "BenchConfig") -> str | None:
         return None
     if cfg.latency_stage != "auto":
         return cfg.latency_stage
-    from srdp_bench.tasks.task_config import load_task_config
+    from srdp_bench.tasks.task_config import PROCESS_KINDS, load_task_config
     stages = load_task_config(cfg.task).stages
-    return next(st.name for st in stages if st.kind in ("polish", "chamfer"))
+    return next(st.name for st in stages if st.kind in PROCESS_KINDS)
 
 
 def latency_ratios(policies: dict[str, dict]) -> dict[str, float]:

@@ -326,13 +326,14 @@ def run_passes(cfg: CalibrateConfig, log=print) -> tuple[list[PassRecord], dict]
 
     import srdp_bench.tasks  # noqa: F401  (registers the envs)
     from srdp_bench.tasks import TASK_ENV_IDS, make_expert
+    from srdp_bench.tasks.task_config import PROCESS_KINDS
 
     torch.set_num_threads(cfg.threads)
     # no stage of a pass may end on the clock before the expert finishes it, nor the episode on its cap
     env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none",
                    stage_time_limit=cfg.stage_time_limit, max_episode_steps=CALIBRATION_EPISODE_STEPS)
     u = env.unwrapped
-    proc = [st for st in u.cfg.stages if st.kind in ("polish", "chamfer")]
+    proc = [st for st in u.cfg.stages if st.kind in PROCESS_KINDS]
     names = [st.name for st in proc]
     plan = episode_plan(cfg.grid(), names, cfg.repeats)[: cfg.num_episodes()]
     raw_names, flag_names = list(u.raw_names), list(u.tracker.flag_names)
@@ -515,13 +516,13 @@ def format_fit(fit: LawFit, wall_s: float | None = None) -> str:
 
 def nominal_law(task: str) -> dict[str, float]:
     """The task file's nominal law (the paper's values): alpha, beta, gamma, log_C[<stage>]."""
-    from srdp_bench.tasks.task_config import load_task_config
+    from srdp_bench.tasks.task_config import PROCESS_KINDS, load_task_config
 
     cfg = load_task_config(task)
     pr = cfg["process"]
     out = dict(alpha=float(pr["alpha"]), beta=float(pr["beta"]), gamma=float(pr["gamma"]))
     for st in cfg.stages:
-        if st.kind in ("polish", "chamfer"):
+        if st.kind in PROCESS_KINDS:
             out[f"log_C[{st.name}]"] = math.log(float(pr["C"]) * float(st["stage_factor"]))
     return out
 

@@ -245,8 +245,8 @@ def record(cfg: DemoConfig) -> Path:
     space = env.unwrapped.single_action_space
     layout = [dict(row, low=float(f"{lo:.7g}"), high=float(f"{hi:.7g}"))    # float32 bounds, as written in the task file
               for row, lo, hi in zip(action_layout(), space.low, space.high)]
-    _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.cfg.version,
-                actions=dict(action_layout=layout, control_freq=int(env.unwrapped.cfg.control_freq),
+    _add_labels(tmp_h5, tmp_json, saved, stage_names, env.unwrapped.task_spec.version,
+                actions=dict(action_layout=layout, control_freq=int(env.unwrapped.task_spec.control_freq),
                              action_note=ACTION_NOTE, noise_mm=cfg.noise_mm,
                              noise_arms=cfg.noise_arms if cfg.noise_mm > 0 else None, relabel=relabel_meta))
     packed = cfg.out / f"{tmp_name}.packed.h5"

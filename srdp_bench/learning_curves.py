@@ -88,7 +88,7 @@ def coverage_at(run_dir: Path, step: int) -> dict[str, float]:
 
 def mean_coverage(rows: list[dict]) -> dict[str, float]:
     """{stage: mean coverage} of the process stages in harness rows, over the episodes that reached each stage."""
-    from srdp_bench.evaluation.runner import PROCESS_KINDS   # the stage kinds whose rows carry a coverage
+    from srdp_bench.tasks.task_config import PROCESS_KINDS   # the stage kinds whose rows carry a coverage
 
     values: dict[str, list[float]] = {}
     for row in rows:

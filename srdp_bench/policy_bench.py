@@ -60,7 +60,7 @@ class _ChunkTimer:
             raise ValueError(f"policy {policy_name!r} does not predict action chunks")
         self.stage_idx = None
         if stage is not None:
-            names = list(self.env.unwrapped.cfg.stage_names)
+            names = list(self.env.unwrapped.task_spec.stage_names)
             if stage not in names:
                 self.env.close()
                 raise ValueError(f"unknown stage {stage!r} for task {task!r}; valid: {', '.join(names)}")

@@ -36,7 +36,6 @@ import torch
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "data" / "calibration"
 CALIBRATION_FORMAT = "srdp-bench-calibration/1"
-PROCESS_KINDS = ("polish", "chamfer")
 # floor (N, m/s, rpm) applied before taking logs, so noisy or negative samples stay finite
 LOG_FLOOR = 1e-6
 
@@ -222,7 +221,7 @@ class ProcessStageSpec:
 
 def process_stages(task: str) -> dict[str, ProcessStageSpec]:
     """Process stages (polish, chamfer) of ``task``'s data file, by name, in workflow order."""
-    from srdp_bench.tasks.task_config import load_task_config
+    from srdp_bench.tasks.task_config import PROCESS_KINDS, load_task_config
 
     cfg = load_task_config(task)
     out = {}

@@ -53,6 +53,7 @@ from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.normalizer import MinMaxNormalizer
 from srdp_bench.diffusion.policy import DiffusionPolicy, bare_env_id
 from srdp_bench.policies import PolicyLoadError
+from srdp_bench.tasks.task_spec import ACTION_LAYOUT
 
 # Fields that may differ between a run and its --resume (they do not change the result).
 RESUME_FREE_FIELDS = ("resume", "stop_after", "out", "export", "num_threads", "log_every", "checkpoint_every",
@@ -62,7 +63,7 @@ SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32, "bfloat16": t
 POSITION_TARGETS = ("tcp", "workpiece", "workpiece-tcp-z", "world")
 #: the observation key holding each arm's TCP pose ([p, q]; p is what relative targets refer to)
 TCP_KEYS = {"left": "extra/left_tcp_pose", "right": "extra/right_tcp_pose"}
-TOOL_MODE_DIMS = (15, 16, 17)   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
+TOOL_MODE_DIMS = ACTION_LAYOUT.tool_modes   # env-action u_spindle, u_grip, u_vacuum (thresholded at 0 by the env)
 NORMALIZER_FIT_WINDOWS = 20000   # windows the action normaliser is fitted on (evenly spaced)
 #: config fields that shape the codec and normalisers: --init-from takes those from its checkpoint
 CODEC_FIELDS = ("position_targets", "compand_mm", "rotvec_starts", "binary_dims", "norm_quantile", "obs_clamp")
@@ -100,7 +101,7 @@ class TrainConfig:
     """clip the gradient norm to this (0: off)"""
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
-    rotvec_starts: tuple[int, ...] = (6, 9)
+    rotvec_starts: tuple[int, ...] = ACTION_LAYOUT.rotvec_starts
     """env-action indices where axis-angle triplets start; the model sees them as 6-D rotations"""
     binary_dims: tuple[int, ...] | None = None
     """two-valued env-action dims; decoded samples snap to the demonstrated values (default: the tool

@@ -9,8 +9,7 @@ the CLIs to env ids; ``make_expert`` builds the scripted expert of an env's task
 from . import coating_polishing, inner_cavity_finishing
 from .coating_expert import CoatingExpert
 from .inner_expert import InnerExpert
-
-TASK_ENV_IDS = {"coating": "CoatingPolishing-v1", "inner": "InnerCavityFinishing-v1"}
+from .task_spec import ACTION_LAYOUT, TASK_ENV_IDS, ActionLayout, TaskSpec, task_spec
 _EXPERTS = {"CoatingPolishing-v1": CoatingExpert, "InnerCavityFinishing-v1": InnerExpert}
 
 
@@ -23,4 +22,5 @@ def make_expert(env, seed: int = 0, faults: tuple[str, ...] = (), process_overri
     return _EXPERTS[env_id](env, seed=seed, faults=faults, process_override=process_override)
 
 
-__all__ = ["coating_polishing", "inner_cavity_finishing", "TASK_ENV_IDS", "make_expert"]
+__all__ = ["coating_polishing", "inner_cavity_finishing", "TASK_ENV_IDS", "make_expert", "task_spec", "TaskSpec",
+           "ActionLayout", "ACTION_LAYOUT"]

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .process_controller import ACTION_DIM
+from .task_config import PROCESS_KINDS
 
 PAD_HOVER = 0.03           # m above the pad where the fast approach ends
 SUPPORT_SEEK_SPEED = 0.03  # m/s descent toward the pad until it is touched
@@ -52,7 +53,7 @@ class ScriptedExpert:
         unknown = [f for f in faults if f not in self.FAULTS]
         if unknown:
             raise ValueError(f"unknown expert faults {unknown}; valid: {', '.join(self.FAULTS)}")
-        process = {st.name for st in env.cfg.stages if st.kind in ("polish", "chamfer")}
+        process = {st.name for st in env.cfg.stages if st.kind in PROCESS_KINDS}
         bad = sorted(set(process_override or {}) - process)
         if bad:
             raise ValueError(f"process_override names {bad}; process stages: {', '.join(sorted(process))}")
@@ -87,7 +88,7 @@ class ScriptedExpert:
             plan.phase, plan.pause_left = self._entry_phase(i, stage), 0.0
             if float(self.env.support_force[i]) < 1.0:   # not pressing the pad: seek it from the hover
                 plan.left_z_offset, plan.support_filt = PAD_HOVER, 0.0
-            elif self.env.cfg.stages[stage].kind in ("polish", "chamfer"):   # entry state: pad pressed
+            elif self.env.cfg.stages[stage].kind in PROCESS_KINDS:   # entry state: pad pressed
                 plan.left_z_offset = -self.env.cfg["press"]["entry_depth"]
                 plan.support_filt = float(self.env.support_force[i])
 

@@ -64,7 +64,8 @@ from .process_controller import ACTION_DIM, I_FORCE, I_VACUUM, ProcessController
 from .process_sim import ProcessRates, RoughnessLaw, SurfaceRegion, smooth_field
 from .rotations import matrix_to_quat, quat_to_matrix
 from .stage_tracker import StageTracker
-from .task_config import TaskConfig, load_task_config
+from .task_config import PROCESS_KINDS, TaskConfig, load_task_config
+from .task_spec import TaskSpec
 
 SPINDLE_ON_RPM = 500.0     # rpm above which the spindle counts as running
 TOUCH_FORCE = 0.5          # N: measured force that counts as contact
@@ -72,7 +73,6 @@ SUPPORT_NEAR_PAD = 0.05    # m: left TCP this close to the pad top counts as sup
 ENTRY_HOVER = 0.04         # m: spindle TCP off the surface at a process stage's entry
 ENTRY_IK_PASSES = 4
 GRIPPER_OPEN = 0.04        # m per finger
-PROCESS_KINDS = ("polish", "chamfer")
 # Gripper pointing down, fingers closing along world x.
 LEFT_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
 # Flags and raw signals the shared stage kinds report; tasks append their own.
@@ -792,6 +792,15 @@ class PolishingTaskEnv(BaseEnv):
         if self._obs_mode in ("state", "state_dict"):
             obs.update(self._object_poses())
         return obs
+
+    @property
+    def task_spec(self) -> TaskSpec:
+        """What this env publishes of its task (:mod:`.task_spec`): action layout, stages with their
+        limits as this env runs them (``stage_time_limit`` included), process presets, version."""
+        spec = getattr(self, "_task_spec", None)
+        if spec is None:
+            spec = self._task_spec = TaskSpec.from_config(self.cfg.path.stem, self.cfg)
+        return spec
 
     def state_layout(self) -> dict[str, tuple[int, int]]:
         """Where each key of the observation lies in the flat ``state`` vector, as ``{"agent/<uid>/qpos":

@@ -27,7 +27,7 @@ from typing import Callable
 
 import torch
 
-from .task_config import FAILURE_CATEGORIES, StageSpec
+from .task_config import FAILURE_CATEGORIES, PROCESS_KINDS, StageSpec
 
 TRACKER_FLAGS = ("out_of_order", "not_started", "timeout")
 CATEGORY_CODES = {"": 0, **{c: i + 1 for i, c in enumerate(FAILURE_CATEGORIES)}}
@@ -57,7 +57,7 @@ class StageTracker:
         self.time_limit = torch.tensor([s.time_limit for s in stages], device=self.device)
         self.transition_limit = torch.tensor([s.transition_limit for s in stages], device=self.device)
         self.is_holding = torch.tensor([s.kind == "stabilise" for s in stages], device=self.device)
-        self.is_polish = torch.tensor([s.kind in ("polish", "chamfer") for s in stages], device=self.device)
+        self.is_polish = torch.tensor([s.kind in PROCESS_KINDS for s in stages], device=self.device)
         N, F, R = num_envs, len(self.flag_names), len(self.raw_names)
         z = dict(device=self.device)
         self.stage = torch.zeros(N, dtype=torch.long, **z)

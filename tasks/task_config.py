@@ -18,6 +18,8 @@ from typing import Any
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 STAGE_KINDS = ("stabilise", "polish", "grasp", "clean", "transport", "chamfer")
+#: the stage kinds that run the material-removal process (roughness law, force and feed bands)
+PROCESS_KINDS = ("polish", "chamfer")
 FAILURE_CATEGORIES = ("STF", "CSF", "PPF", "OTH")
 
 _PROCESS = ("region", "spindle_rpm", "stage_factor", "target_ra", "log_tolerance", "force_band", "feed_band",

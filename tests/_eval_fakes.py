@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from srdp_bench.policies import Policy, PolicyLoadError, register_policy
+from srdp_bench.tasks.task_spec import TaskSpec
 
 
 class HoldPolicy(Policy):
@@ -182,6 +183,8 @@ class ScriptedEnv:
         self.cfg = FakeCfg([FakeStage(i, n, k, params=dict(POLISH, region=f"r{i}") if k in ("polish", "chamfer")
                                       else {}) for i, (n, k) in enumerate(zip(names, kinds))])
         self.stage_names = tuple(names)
+        self.task_spec = TaskSpec(name="fake", env_id="", version=self.cfg.version, control_freq=round(1 / self.cfg.dt),
+                                  stages=self.cfg.stages, process=self.cfg.process)
         self.flag_names = self.FLAGS
         self.raw_names = self.RAW
         self.S = len(kinds)
@@ -217,6 +220,14 @@ class ScriptedEnv:
         self.seed = seed
         info = self.get_info()
         return self.get_obs(info), info
+
+    def skip_to_stage(self, target):
+        """As the task envs' public hook: the workflow moves to ``target``, its clocks restart, and the
+        stage is prompted into its entry state."""
+        self.tracker.stage[:] = int(target)
+        self.tracker.t_in_stage[:] = 0.0
+        self.tracker.since_prev_end[:] = 0.0
+        self.prompt_stage()
 
     def prompt_stage(self):
         cur = int(self.tracker.stage[0])

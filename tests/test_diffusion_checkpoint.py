@@ -19,13 +19,13 @@ OBS, ACT = 5, 18
 
 
 class FakeEnv:
-    """What a learned policy may read from the env: spaces, spec id, task config version."""
+    """What a learned policy may read from the env: spaces, spec id, the task version it publishes."""
 
     def __init__(self, obs_dim=OBS, act_dim=ACT, env_id="CoatingPolishing-v1", version="synthetic-0"):
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.single_action_space = gym.spaces.Box(-1, 1, (act_dim,), np.float32)
         self.spec = SimpleNamespace(id=env_id)
-        self.cfg = {"version": version}
+        self.task_spec = SimpleNamespace(version=version)
 
     @property
     def unwrapped(self):

@@ -31,13 +31,8 @@ def _env_facts(env) -> dict[str, Any]:
     u = env.unwrapped
     obs_space = getattr(u, "single_observation_space", None)
     act_space = getattr(u, "single_action_space", None)
-    cfg = getattr(u, "cfg", None)
-    version = None
-    if cfg is not None:
-        try:
-            version = cfg["version"]
-        except (KeyError, TypeError):
-            version = getattr(cfg, "version", None)
+    spec = getattr(u, "task_spec", None)          # what the task publishes (srdp_bench.tasks.task_spec)
+    version = getattr(spec, "version", None)
     return dict(env_id=u.spec.id if getattr(u, "spec", None) is not None else None,
                 obs_shape=tuple(obs_space.shape) if obs_space is not None and obs_space.shape is not None else None,
                 action_dim=int(act_space.shape[-1]) if act_space is not None else None,

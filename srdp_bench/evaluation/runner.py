@@ -47,12 +47,13 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
+from srdp_bench.tasks.task_config import PROCESS_KINDS
+
 from .protocol import Episode
 
 ROW_SCHEMA = 1
 CATEGORY_NAMES = ("", "STF", "CSF", "PPF", "OTH")
 TRANSITION_REASONS = {0: "ok", 1: "out_of_order", 2: "not_started"}
-PROCESS_KINDS = ("polish", "chamfer")
 VIOLATIONS = ("force_band", "feed_band", "force_rate", "feed_rate", "roughness_band")
 CHAMFER_KEY = "chamfer_width_mm"
 RA_PREFIX = "ra_points_"
@@ -111,14 +112,15 @@ class TaskInfo:
 
     @classmethod
     def from_env(cls, task: str, env) -> "TaskInfo":
+        """From what the env publishes: its ``task_spec`` (:mod:`srdp_bench.tasks.task_spec`), flag and
+        raw signal names, action space and gymnasium spec."""
         u = env.unwrapped
-        cfg = u.cfg
+        spec = u.task_spec
         space = u.single_action_space
         return cls(task=task, env_id=u.spec.id if u.spec is not None else type(u).__name__,
-                   version=str(getattr(cfg, "version", "")), stage_names=tuple(u.stage_names),
-                   kinds=tuple(s.kind for s in cfg.stages), stages=tuple(cfg.stages),
-                   flag_names=tuple(u.flag_names), raw_names=tuple(getattr(u, "raw_names", ())),
-                   dt=float(cfg.dt), process=dict(cfg["process"]),
+                   version=str(spec.version), stage_names=tuple(spec.stage_names), kinds=tuple(spec.stage_kinds),
+                   stages=tuple(spec.stages), flag_names=tuple(u.flag_names), raw_names=tuple(getattr(u, "raw_names", ())),
+                   dt=float(spec.dt), process=dict(spec.process),
                    act_low=np.asarray(space.low, dtype=np.float64), act_high=np.asarray(space.high, dtype=np.float64))
 
     def workflow_indices(self, workflow: Iterable[str] | None) -> list[int]:
@@ -244,31 +246,20 @@ class ProcessMonitor:
 
 
 def _action_indices() -> dict[str, int]:
-    from srdp_bench.tasks import process_controller as pc
+    from srdp_bench.tasks.task_spec import ACTION_LAYOUT as a
 
-    return {"omega": pc.I_OMEGA, "feed": pc.I_FEED, "force": pc.I_FORCE, "spindle": pc.I_SPINDLE,
-            "process_min_force": pc.PROCESS_MODE_MIN_FORCE}
+    return {"omega": a.omega, "feed": a.feed, "force": a.force, "spindle": a.spindle,
+            "process_min_force": a.process_min_force}
 
 
 # ---------------------------------------------------------------------------- env hooks
 def skip_to_stage(env, target: int) -> None:
     """Move the env's workflow to stage ``target`` (jumping over the stages in between, unjudged)
-    and put the scene in that stage's entry state (``prompt_stage``).
-
-    Uses ``env.unwrapped.skip_to_stage(target)`` when the env offers it. The fallback sets the
-    stage tracker's current stage and restarts its clocks, then calls ``prompt_stage()`` (which
-    also clears the stage accumulators and marks the stage prompted). ``target`` may be the number
-    of stages (the rest of the workflow is skipped; nothing is teleported).
+    and put the scene in that stage's entry state, through the env's public
+    ``skip_to_stage(target)`` (:class:`~srdp_bench.tasks.polishing_env.PolishingTaskEnv`). ``target``
+    may be the number of stages (the rest of the workflow is skipped; nothing is teleported).
     """
-    u = env.unwrapped
-    if hasattr(u, "skip_to_stage"):
-        u.skip_to_stage(target)
-        return
-    tr = u.tracker
-    tr.stage[:] = int(target)
-    tr.t_in_stage[:] = 0.0
-    tr.since_prev_end[:] = 0.0
-    u.prompt_stage()
+    env.unwrapped.skip_to_stage(int(target))
 
 
 def _bools(t) -> list[bool]:

@@ -73,6 +73,7 @@ import scipy.sparse as sp
 import torch
 
 from srdp_bench.process_model import LOG_FLOOR, StageTable
+from srdp_bench.tasks.task_spec import ACTION_LAYOUT as ENV_ACTION
 
 LOG_FLOOR_LOG = math.log(LOG_FLOOR)
 OSQP_SOLVED = (1, 2)   # OSQP status_val: solved, solved inaccurate
@@ -97,12 +98,13 @@ class Normaliser(Protocol):
 
 @dataclass(frozen=True)
 class ActionLayout:
-    """Where F, v and omega sit in the flat action (the env's ``[p(6), r(6), omega, v, F, u(3)]``;
-    ``tasks/process_controller.py``: I_OMEGA=12, I_FEED=13, I_FORCE=14)."""
+    """Where F, v and omega sit in a flat action: by default the env's, as the tasks publish it
+    (:data:`srdp_bench.tasks.task_spec.ACTION_LAYOUT`); a policy whose model-side action is encoded
+    passes the encoded indices."""
 
-    force: int = 14
-    feed: int = 13
-    omega: int = 12
+    force: int = ENV_ACTION.force
+    feed: int = ENV_ACTION.feed
+    omega: int = ENV_ACTION.omega
 
 
 @dataclass
