@@ -168,7 +168,7 @@ def test_a_run_that_did_not_resolve_its_default_checkpoint_gets_it_captured_at_a
     shipped = tmp_path / "repo" / "srdp_bench" / "data" / "checkpoints" / "toy_alpha.pt"
     shipped.parent.mkdir(parents=True)
     shipped.write_bytes(b"shipped weights")
-    monkeypatch.setattr(LB, "REPO_ROOT", tmp_path / "repo")
+    monkeypatch.setattr(LB.record, "REPO_ROOT", tmp_path / "repo")   # where build_record looks for shipped files
     prov = PV.collect(["srdp_bench/eval.py", "--policy", "toy"], checkpoint=None)   # older runs recorded None
     _, rec = added(tmp_path, lb, provenance=prov)
     p = rec["provenance"]

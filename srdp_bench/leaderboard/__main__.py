@@ -1,0 +1,7 @@
+"""``python -m srdp_bench.leaderboard``."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
