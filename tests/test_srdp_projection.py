@@ -475,15 +475,16 @@ def test_daqp_matches_osqp_on_the_same_qps():
 def test_osqp_answers_a_qp_daqp_cannot_settle(monkeypatch):
     """When DAQP reports anything but optimal or infeasible (cycling, its iteration limit), the
     persistent OSQP problem answers that QP and the projection is unchanged."""
-    from srdp_bench.srdp import constraints
 
     p = ChunkParams(alpha=-0.16, gamma=0.33, b=-1.43, tol=0.11, F_min=4.0, F_max=25.0, v_min=0.008, v_max=0.06,
                     dF=3.0, dv=0.02, F_prev=10.0, v_prev=0.03)
     rng = np.random.default_rng(7)
     F0, v0 = rng.uniform(4, 29, 16), rng.uniform(0.005, 0.065, 16)
     F_ref, v_ref, *_ = ChunkProjector(ConstraintConfig()).project_one(F0, v0, p)
-    real = constraints.daqp.solve
-    monkeypatch.setattr(constraints.daqp, "solve", lambda *a, **k: (*real(*a, **k)[:2], -2, {}))   # "cycling"
+    import daqp
+
+    real = daqp.solve
+    monkeypatch.setattr(daqp, "solve", lambda *a, **k: (*real(*a, **k)[:2], -2, {}))   # "cycling"
     proj = ChunkProjector(ConstraintConfig())
     F, v, infeasible, _, n_qp = proj.project_one(F0, v0, p)
     assert n_qp > 0 and not infeasible and proj._hard.daqp_solves == 0 and proj._hard.iterations > 0

@@ -1,0 +1,221 @@
+"""SRDP constraint library: the energies E_R, E_B, E_D and the closed-form guidance step on them
+(see :mod:`srdp_bench.srdp.constraints`)."""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from srdp_bench.process_model import LOG_FLOOR, StageTable
+
+from .constraint_config import ActionLayout, ConstraintConfig, Normaliser, _prev_array, _prev_tensor
+
+
+# ----------------------------------------------------------------------------- energies
+@dataclass
+class Energies:
+    """Per-chunk energies (B,): E_R, E_P = E_B + E_D."""
+
+    E_R: torch.Tensor
+    E_B: torch.Tensor
+    E_D: torch.Tensor
+
+    @property
+    def E_P(self) -> torch.Tensor:
+        return self.E_B + self.E_D
+
+
+def predicted_log_ra(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable) -> torch.Tensor:
+    """(B, H) calibrated log Ra_hat at each chunk's stage preset speed (F, v floored before the log)."""
+    rows = table.gather(stage_idx)
+    return (rows["log_C_bar"].unsqueeze(-1) + table.alpha * torch.log(F.clamp(min=LOG_FLOOR) / table.F_ref)
+            + table.gamma * torch.log(v.clamp(min=LOG_FLOOR) / table.v_ref))
+
+
+def constraint_energies(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
+                        cfg: ConstraintConfig, prev: torch.Tensor | None = None) -> Energies:
+    """E_R, E_B, E_D (each (B,)) of physical chunks F, v (B, H); differentiable in F and v.
+
+    Zero for chunks of non-process stages and for a disabled term (``use_roughness``,
+    ``use_feasibility``).
+    """
+    if F.shape != v.shape or F.dim() != 2:
+        raise ValueError(f"F and v must be (B, H) of one shape, got {tuple(F.shape)} and {tuple(v.shape)}")
+    B, H = F.shape
+    rows = table.gather(stage_idx)
+    mask = rows["is_process"]
+    zero = torch.zeros(B, dtype=F.dtype, device=F.device)
+    if cfg.use_roughness:
+        err = predicted_log_ra(F, v, stage_idx, table) - rows["log_target"].unsqueeze(-1)
+        E_R = torch.where(mask, (cfg.step_weights(H, F) * err**2).sum(-1), zero)
+    else:
+        E_R = zero
+    if not cfg.use_feasibility:
+        return Energies(E_R, zero, zero)
+    one = torch.ones_like(rows["F_max"])
+    sF = torch.where(mask, rows["F_max"] - rows["F_min"], one).unsqueeze(-1)
+    sv = torch.where(mask, rows["v_max"] - rows["v_min"], one).unsqueeze(-1)
+    relu = torch.relu
+    E_B = (((relu(F - rows["F_max"].unsqueeze(-1)) ** 2 + relu(rows["F_min"].unsqueeze(-1) - F) ** 2) / sF**2).sum(-1)
+           + ((relu(v - rows["v_max"].unsqueeze(-1)) ** 2 + relu(rows["v_min"].unsqueeze(-1) - v) ** 2) / sv**2).sum(-1))
+    p = _prev_tensor(prev, B, F)
+    linked = torch.isfinite(p).all(-1)
+    F_prev = torch.cat([torch.where(linked, p[:, 0], F[:, 0].detach()).unsqueeze(-1), F[:, :-1]], dim=-1)
+    v_prev = torch.cat([torch.where(linked, p[:, 1], v[:, 0].detach()).unsqueeze(-1), v[:, :-1]], dim=-1)
+    dF_over = relu((F - F_prev).abs() - rows["dF"].unsqueeze(-1))
+    dv_over = relu((v - v_prev).abs() - rows["dv"].unsqueeze(-1))
+    first = torch.ones(B, H, dtype=F.dtype, device=F.device)
+    first[:, 0] = linked.to(F.dtype)   # an unlinked first step has no rate term
+    E_D = ((dF_over**2 / sF**2 + dv_over**2 / sv**2) * first).sum(-1)
+    return Energies(E_R, torch.where(mask, E_B, zero), torch.where(mask, E_D, zero))
+
+
+def grad_to_normalised(grad_phys: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """Chain rule through a min-max normaliser x_phys = low + (x + 1) (high - low) / 2:
+    dE/dx = dE/dx_phys * (high - low) / 2 (broadcast over the last axis)."""
+    return grad_phys * (torch.as_tensor(high) - torch.as_tensor(low)).to(grad_phys) / 2
+
+
+@dataclass
+class GuidanceInfo:
+    """Energies before the step and the largest change the step made (normalised units)."""
+
+    energies: Energies
+    max_change: float
+
+
+class AffineColumns(NamedTuple):
+    """An affine normaliser's F and v columns, ``phys = lo + (x + 1) half``, in the forms the
+    hot paths read: ``lo``, ``half`` (2,) arrays; ``floats`` = (lo_F, half_F, lo_v, half_v);
+    ``stacked`` = (half, lo + half), each (1, 2, 1), so that ``phys = x * half + (lo + half)``."""
+
+    lo: np.ndarray
+    half: np.ndarray
+    floats: tuple[float, float, float, float]
+    stacked: tuple[np.ndarray, np.ndarray]
+
+
+_AFFINE: "weakref.WeakKeyDictionary[Normaliser, dict]" = weakref.WeakKeyDictionary()
+
+
+def _affine(normaliser: Normaliser, layout: ActionLayout, A: int) -> AffineColumns:
+    """The :class:`AffineColumns` of ``normaliser`` (read off by unnormalising -1 and 0; the
+    diffusion core's min-max normaliser is affine). Cached per normaliser object, which is taken
+    to be immutable."""
+    try:
+        return _AFFINE[normaliser][(layout, A)]
+    except (KeyError, TypeError):      # not cached yet, or the normaliser is not weak-referenceable
+        pass
+    cols = [layout.force, layout.feed]
+    lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
+    half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
+    out = AffineColumns(lo, half, (float(lo[0]), float(half[0]), float(lo[1]), float(half[1])),
+                        (half.reshape(1, 2, 1), (lo + half).reshape(1, 2, 1)))
+    try:
+        _AFFINE.setdefault(normaliser, {})[(layout, A)] = out
+    except TypeError:
+        pass
+    return out
+
+
+class GuidancePlan:
+    """The guidance objective ``G = gamma_R E_R + gamma_P E_P`` of :func:`constraint_energies`
+    (disabled terms dropped) with its closed-form gradient, for one batch of chunks.
+
+    Built once per sampled chunk (stage rows, the link to the last executed step, the weights);
+    :meth:`gradients` then runs at every guided denoising step. It works in numpy float64 on the
+    force and feed columns only, stacked as X = (F, v) of shape (B, 2, H) so that each operation
+    serves both: for 16-step chunks the per-op overhead of torch (and of an autograd graph) costs
+    more than the arithmetic. The derivatives equal autograd's through :func:`constraint_energies`
+    (tested). Per term and column (F shown; v alike), with ``s_F = F_max - F_min`` (1 outside
+    process stages, whose rows get zero gradient):
+
+    * E_R: ``2 w_t e_t alpha / F_t`` (and ``gamma / v_t``), ``e_t`` the log-Ra error, 0 below the log floor;
+    * E_B: ``2 (relu(F - F_max) - relu(F_min - F)) / s_F^2``;
+    * E_D: ``r_t - r_{t+1}`` with ``r_t = 2 first_t relu(|d_t| - dF) sign(d_t) / s_F^2``,
+      ``d_t = F_t - F_{t-1}``: F_t is the current value of step t and the previous value of t + 1.
+    """
+
+    _COLUMNS = ("log_C_bar", "log_target", "F_min", "v_min", "F_max", "v_max", "dF", "dv")
+
+    def __init__(self, stage_idx: torch.Tensor, table: StageTable, cfg: ConstraintConfig, B: int, H: int,
+                 prev: torch.Tensor | None = None, rows: dict[str, torch.Tensor] | None = None):
+        rows = table.gather(stage_idx) if rows is None else rows
+        # the stage columns in one conversion: (B, 8, 1), in the order of _COLUMNS
+        col = torch.stack([rows[k] for k in self._COLUMNS], 1).detach().cpu().double().numpy().reshape(B, -1, 1)
+        mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1, 1)
+        self.alpha, self.gamma = float(table.alpha), float(table.gamma)
+        self.rough = bool(cfg.use_roughness and cfg.gamma_R)
+        self.feas = bool(cfg.use_feasibility and cfg.gamma_P)
+        # non-process rows get zero gradient: their coefficients are zeroed here
+        if self.rough:
+            w = np.ones(H) if cfg.weights is None else np.asarray(cfg.weights, dtype=float)
+            self.c_R = 2.0 * cfg.gamma_R * w * mask[:, 0]                   # (B, H)
+            self.coef = np.array([self.alpha, self.gamma]).reshape(1, 2, 1)
+            self.err0 = col[:, 0] - self.alpha * math.log(table.F_ref) - self.gamma * math.log(table.v_ref) \
+                - col[:, 1]                                                  # (B, 1)
+        if self.feas:
+            p = _prev_array(prev, B)
+            linked = np.isfinite(p).all(-1).reshape(B, 1, 1)
+            self.prev = np.where(linked, p.reshape(B, 2, 1), 0.0)            # (B, 2, 1); 0 where unlinked
+            self.first = np.ones((B, 1, H))                                   # 0: step 1 has no link
+            self.first[:, :, :1] = linked
+            self.lo, self.hi, self.step = col[:, 2:4], col[:, 4:6], col[:, 6:8]   # (B, 2, 1) each
+            span = np.where(mask, self.hi - self.lo, 1.0)
+            self.k = 2.0 * cfg.gamma_P / span**2 * mask                       # (B, 2, 1)
+
+    def gradients(self, X: np.ndarray) -> np.ndarray:
+        """dG/dX (B, 2, H) at physical X = (F, v) (B, 2, H) (numpy float64)."""
+        if self.rough:
+            Xc = np.maximum(X, LOG_FLOOR)
+            c = self.c_R * (self.err0 + (self.coef * np.log(Xc)).sum(1))      # (B, H)
+            g = np.where(X >= LOG_FLOOR, c[:, None, :] * self.coef / Xc, 0.0)
+        else:
+            g = np.zeros_like(X)
+        if self.feas:
+            bound = X - np.minimum(np.maximum(X, self.lo), self.hi)            # relu(X - hi) - relu(lo - X)
+            d = X - np.concatenate((self.prev, X[..., :-1]), axis=-1)         # X_t - X_{t-1}
+            r = self.first * (d - np.minimum(np.maximum(d, -self.step), self.step))   # sign(d) relu(|d| - step)
+            r[..., :-1] -= r[..., 1:]
+            g += self.k * (bound + r)
+        return g
+
+
+def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
+                  cfg: ConstraintConfig, prev: torch.Tensor | None = None, layout: ActionLayout = ActionLayout(),
+                  scale: float = 1.0, rows: dict[str, torch.Tensor] | None = None, with_info: bool = True,
+                  plan: GuidancePlan | None = None) -> tuple[torch.Tensor, GuidanceInfo | None]:
+    """One guidance update of the normalised chunk x (B, H, A):
+    ``x - scale * (gamma_R dE_R/dx + gamma_P dE_P/dx)`` (each element's change clamped to
+    ``max_guidance_step``). Only the F and v columns change; x is not modified in place. Gradients
+    are :class:`GuidancePlan`'s closed form (pass ``plan`` to reuse one across the steps of a
+    chunk), chained through the (affine) normaliser. ``with_info=False`` skips the energies report
+    (the sampler does not read it) and returns None in its place."""
+    B, H, A = x.shape
+    plan = plan or GuidancePlan(stage_idx, table, cfg, B, H, prev, rows)
+    cols = [layout.force, layout.feed]
+    half, offset = _affine(normaliser, layout, A).stacked      # phys = x * half + offset, (1, 2, 1) each
+    xn = x.numpy(force=True)
+    X = xn[..., cols].transpose(0, 2, 1) * half + offset     # (B, 2, H) physical, float64
+    d = (-scale) * half * plan.gradients(X)
+    m = cfg.max_guidance_step
+    if m is not None:
+        d = np.minimum(np.maximum(d, -m), m)
+    d[~np.isfinite(d)] = 0.0                                 # a NaN (or, unclamped, an inf) does not move
+    on = xn.copy()
+    on[..., cols] += d.transpose(0, 2, 1).astype(on.dtype)      # the step in the chunk's dtype, then added
+    out = torch.from_numpy(on).to(x.device)
+    if not with_info:
+        return out, None
+    phys = normaliser.unnormalize(x)
+    en = constraint_energies(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, cfg, prev)
+    return out, GuidanceInfo(_detach(en), float(np.abs(d).max()) if x.numel() else 0.0)
+
+
+def _detach(en: Energies) -> Energies:
+    return Energies(en.E_R.detach(), en.E_B.detach(), en.E_D.detach())
