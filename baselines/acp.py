@@ -36,20 +36,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.codec import axis_angle_to_matrix
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
-from srdp_bench.policies import PolicyLoadError, register_policy
+from srdp_bench.policies import PolicyLoadError
 from srdp_bench.tasks.task_spec import ACTION_LAYOUT
-from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
+from srdp_bench.training import MethodTrainer, TrainConfig, register_method
 
 NAME = "acp"
 ENV_ACTION_DIM = ACTION_LAYOUT.dim                  # the env's flat action (the task's published layout)
@@ -244,7 +242,7 @@ class ACPPolicy(DiffusionPolicy):
         return env
 
 
-@register_trainer(NAME)
+@register_method(NAME)
 class ACPTrainer(MethodTrainer):
     """The bare core's noise-prediction loss on ACP labels (:func:`acp_labels`)."""
 
@@ -270,17 +268,3 @@ class ACPTrainer(MethodTrainer):
         return dict(cfg.rule.to_dict(), env_action_dim=ENV_ACTION_DIM, force_max=task_force_max(cfg.task),
                     force_signal=FORCE_SIGNAL)
 
-    def make_policy(self, payload: dict, env) -> ACPPolicy:
-        return ACPPolicy.from_payload(payload, env)
-
-
-# ---------------------------------------------------------------------- registry
-def load_acp(env, path: Path) -> ACPPolicy:
-    payload = load_checkpoint(path, policy=NAME)
-    return ACPPolicy.from_payload(payload, env, source=str(path))
-
-
-@register_policy(NAME)
-def make_acp_policy(env, task: str, checkpoint: Path | None) -> ACPPolicy:
-    path = checkpoint_or_shipped(NAME, task, checkpoint)
-    return load_acp(env, path)

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -54,13 +53,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
-from srdp_bench.policies import PolicyLoadError, register_policy
+from srdp_bench.policies import PolicyLoadError
 from srdp_bench.srdp.stage_model import StageInference
-from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
+from srdp_bench.training import MethodTrainer, TrainConfig, register_method
 
 NAME = "hil"
 
@@ -277,7 +275,7 @@ class HILPolicy(DiffusionPolicy):
 
 
 # ---------------------------------------------------------------------- trainer
-@register_trainer(NAME)
+@register_method(NAME)
 class HILTrainer(MethodTrainer):
     """Stage-routed noise-prediction loss of the S denoisers + lambda_sel CE of the selector."""
 
@@ -337,17 +335,6 @@ class HILTrainer(MethodTrainer):
         return loss, dict(l_diff=float(l_diff.detach()), l_sel=float(l_sel.detach()), sel_acc=float(acc),
                           stages_in_batch=float(len(present)))
 
-    def make_policy(self, payload: dict, env) -> HILPolicy:
-        return HILPolicy.from_payload(payload, env, task=payload["meta"].get("task"))
-
-
-# ---------------------------------------------------------------------- registry
-def load_hil(env, path: Path, task: str | None = None, **kw) -> HILPolicy:
-    payload = load_checkpoint(path, policy=NAME)
-    return HILPolicy.from_payload(payload, env, source=str(path), task=task, **kw)
-
-
-@register_policy(NAME)
-def make_hil_policy(env, task: str, checkpoint: Path | None) -> HILPolicy:
-    path = checkpoint_or_shipped(NAME, task, checkpoint)
-    return load_hil(env, path, task)
+    @classmethod
+    def policy_kwargs(cls, task: str | None, variant: str) -> dict[str, Any]:
+        return {"task": task}

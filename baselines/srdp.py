@@ -47,7 +47,6 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -55,16 +54,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from srdp_bench.dataset import DemoDataset
-from srdp_bench.diffusion.checkpoint import checkpoint_or_shipped, load_checkpoint
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
-from srdp_bench.policies import PolicyLoadError, register_policy
+from srdp_bench.policies import PolicyLoadError
 from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, ConstraintConfig, GuidancePlan,
                                          ProjectionPlan, ProjectionResult, guidance_step, project_actions)
 from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, ordered_transition,
                                          transition_loss, transition_matrix)
-from srdp_bench.training import MethodTrainer, TrainConfig, register_trainer
+from srdp_bench.training import MethodTrainer, TrainConfig, register_method
 
 NAME = "srdp"
 ENV_LAYOUT = ActionLayout()  # the env action's F, v, omega (the task's published layout)
@@ -327,7 +325,7 @@ class SRDPPolicy(DiffusionPolicy):
                                  k_c=cc.k_c)
 
 
-@register_trainer(NAME)
+@register_method(NAME, variants=tuple(v for v in ABLATIONS if v != NAME))
 class SRDPTrainer(MethodTrainer):
     """L_diff + lambda_s L_stage + lambda_t L_trans on :class:`SRDPModel`."""
 
@@ -396,22 +394,6 @@ class SRDPTrainer(MethodTrainer):
         return loss, dict(l_diff=float(l_diff.detach()), l_stage=float(l_stage.detach()), l_trans=float(l_trans.detach()),
                           stage_acc=float(acc))
 
-    def make_policy(self, payload: dict, env) -> SRDPPolicy:
-        return SRDPPolicy.from_payload(payload, env, task=payload["meta"].get("task"))
-
-
-# ---------------------------------------------------------------------- registry
-def load_srdp(env, path: Path, task: str, variant: str = NAME, **kw) -> SRDPPolicy:
-    payload = load_checkpoint(path, policy=NAME)
-    return SRDPPolicy.from_payload(payload, env, source=str(path), task=task, variant=variant, **kw)
-
-
-def _factory(variant: str):
-    def make(env, task: str, checkpoint: Path | None) -> SRDPPolicy:
-        return load_srdp(env, checkpoint_or_shipped(NAME, task, checkpoint, used_by=variant), task, variant)
-    make.__name__ = f"make_{variant.replace('-', '_')}_policy"
-    return make
-
-
-for _variant in ABLATIONS:
-    register_policy(_variant)(_factory(_variant))
+    @classmethod
+    def policy_kwargs(cls, task: str | None, variant: str) -> dict[str, Any]:
+        return {"task": task, "variant": variant}

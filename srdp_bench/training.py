@@ -47,7 +47,8 @@ from srdp_bench.dataset import DemoDataset
 from srdp_bench.provenance import sha256_file, shareable_path
 from srdp_bench.diffusion.codec import ActionCodec, PlanarFrame
 from srdp_bench.atomic_io import atomic_write_bytes, atomic_write_text, check_writable_folder
-from srdp_bench.diffusion.checkpoint import cast_state_dict, load_checkpoint, make_payload, save_checkpoint
+from srdp_bench.diffusion.checkpoint import (cast_state_dict, checkpoint_or_shipped, load_checkpoint, make_payload,
+                                             save_checkpoint)
 from srdp_bench.diffusion.ema import EMA
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.normalizer import MinMaxNormalizer
@@ -323,11 +324,47 @@ class MethodTrainer:
         loss = model.loss(batch["obs"], batch["action"], generator=generator)
         return loss, {}
 
+    @classmethod
+    def policy_kwargs(cls, task: str | None, variant: str) -> dict[str, Any]:
+        """Keyword arguments of ``policy_cls.from_payload`` besides the payload, env and source, for
+        registered name ``variant`` on ``task`` (DP and ACP: none)."""
+        return {}
+
     def make_policy(self, payload: dict, env) -> DiffusionPolicy:
-        return self.policy_cls.from_payload(payload, env)
+        """The policy of an in-training payload (the periodic evaluation)."""
+        return self.policy_cls.from_payload(payload, env, **self.policy_kwargs(payload["meta"].get("task"), self.name))
+
+    @classmethod
+    def load_policy(cls, env, path: Path, task: str | None, variant: str | None = None) -> DiffusionPolicy:
+        """The policy of checkpoint ``path`` (its ``policy`` must be this method's name)."""
+        payload = load_checkpoint(path, policy=cls.name)
+        return cls.policy_cls.from_payload(payload, env, source=str(path), **cls.policy_kwargs(task, variant or cls.name))
 
 
 _TRAINERS: dict[str, type[MethodTrainer]] = {}
+
+
+def register_method(name: str, variants: tuple[str, ...] = ()) -> Callable[[type[MethodTrainer]], type[MethodTrainer]]:
+    """Class decorator for a diffusion method's :class:`MethodTrainer`: registers its trainer under
+    ``name`` and, under ``name`` and each of ``variants`` (ablations that share its checkpoint), a
+    policy factory that loads ``--checkpoint`` or the shipped ``<name>_<task>.pt``."""
+    from srdp_bench.policies import register_policy
+
+    def wrap(cls: type[MethodTrainer]) -> type[MethodTrainer]:
+        register_trainer(name)(cls)
+        for variant in (name, *variants):
+            register_policy(variant)(_policy_factory(cls, variant))
+        return cls
+    return wrap
+
+
+def _policy_factory(cls: type[MethodTrainer], variant: str):
+    def make(env, task: str, checkpoint: Path | None) -> DiffusionPolicy:
+        path = checkpoint_or_shipped(cls.name, task, checkpoint, used_by=variant)
+        return cls.load_policy(env, path, task, variant)
+    make.__name__ = make.__qualname__ = f"make_{variant.replace('-', '_')}_policy"
+    make.__module__ = cls.__module__
+    return make
 
 
 def register_trainer(name: str) -> Callable[[type[MethodTrainer]], type[MethodTrainer]]:
