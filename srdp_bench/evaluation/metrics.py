@@ -197,45 +197,91 @@ def summarize(rows: list[dict], *, task: str | None = None, policy: str | None =
         rows = [r for r in rows if r.get("task") == task]
     task = _single(rows, "task", task)
     policy = _single(rows, "policy", policy)
-    ok = [r for r in rows if r.get("status") == "ok"]
-    errors = [r for r in rows if r.get("status") != "ok"]
-    n_err = len(errors)
     workflows = {tuple(r.get("workflow", ())) for r in rows}
     if len(workflows) > 1:
         raise ValueError(f"rows mix workflows {sorted(workflows)}; summarize one workflow at a time")
     stages = list(next(iter(workflows))) if workflows else []
+    n_err = sum(r.get("status") != "ok" for r in rows)
+    return {
+        **_identity(rows, task, policy, stages),
+        **_rates(rows, stages, n_err),
+        "prompted": {s: sum(r.get("prompt_reason", {}).get(s) == "failed_transition" for r in rows) for s in stages},
+        **_failure_counts(rows, stages),
+        "roughness": _roughness(rows, stages),
+        "chamfer": _chamfer(rows),
+        "violations": _violations(rows, stages),
+        "process": _process(rows, stages),
+        "timing": {"wall_s_total": _round(sum(r.get("wall_s", 0.0) for r in rows)),
+                   "wall_s_mean": _round(_mean(r.get("wall_s", 0.0) for r in rows)),
+                   "steps_mean": _round(_mean(r.get("steps", 0) for r in rows)),
+                   "sim_time_s_mean": _round(_mean(r.get("sim_time_s") or 0.0 for r in rows))},
+    }
+
+
+def _identity(rows: list[dict], task, policy, stages: list[str]) -> dict:
+    """The summary's identity fields, episode counts and error list."""
     first = rows[0] if rows else {}
+    errors = [r for r in rows if r.get("status") != "ok"]
+    return {
+        "schema": SUMMARY_SCHEMA,
+        "task": task, "policy": policy, "stages": stages,
+        "protocol": first.get("protocol"), "protocol_version": first.get("protocol_version"),
+        "checkpoint": first.get("checkpoint"), "env_id": first.get("env_id"), "task_version": first.get("task_version"),
+        "skipped": first.get("skipped", []),
+        "episodes": len(rows), "ok": sum(r.get("status") == "ok" for r in rows),
+        "groups": len({int(r["group"]) for r in rows}),
+        "errors": [{"group": r["group"], "trial": r["trial"], "seed": r["seed"],
+                    **{k: (r.get("error") or {}).get(k) for k in ("where", "type", "message")}} for r in errors],
+        "retried": sum(bool(r.get("earlier_errors")) for r in rows),
+    }
 
-    def by_group(pred) -> dict[int, list[bool]]:
-        out: dict[int, list[bool]] = defaultdict(list)
-        for r in rows:
-            out[int(r["group"])].append(bool(pred(r)))
-        return dict(out)
 
-    def succ(r, s):
-        return bool(r.get("success", {}).get(s, False))
+def _by_group(rows: list[dict], pred) -> dict[int, list[bool]]:
+    out: dict[int, list[bool]] = defaultdict(list)
+    for r in rows:
+        out[int(r["group"])].append(bool(pred(r)))
+    return dict(out)
 
-    def trans(r, s):
-        return bool(r.get("transition", {}).get(s, False))
 
-    succ_bg = {s: by_group(lambda r, s=s: succ(r, s)) for s in stages}
-    trans_bg = {s: by_group(lambda r, s=s: trans(r, s)) for s in stages[1:]}
+def _succ(r: dict, s: str) -> bool:
+    return bool(r.get("success", {}).get(s, False))
+
+
+def _trans(r: dict, s: str) -> bool:
+    return bool(r.get("transition", {}).get(s, False))
+
+
+def _rates(rows: list[dict], stages: list[str], n_err: int) -> dict:
+    """Stage and transition success per stage (over groups), their averages, and the workflow-level rates."""
+    succ_bg = {s: _by_group(rows, lambda r, s=s: _succ(r, s)) for s in stages}
+    trans_bg = {s: _by_group(rows, lambda r, s=s: _trans(r, s)) for s in stages[1:]}
     success = {s: group_rate(bg, n_err) for s, bg in succ_bg.items()}
     transition = {s: group_rate(bg, n_err) for s, bg in trans_bg.items()}
-    succ_ep = [[succ(r, s) for s in stages] for r in rows]
-    trans_ep = [[trans(r, s) for s in stages[1:]] for r in rows]
+    succ_ep = [[_succ(r, s) for s in stages] for r in rows]
+    trans_ep = [[_trans(r, s) for s in stages[1:]] for r in rows]
 
     def wf_ok(r):
-        return all(succ(r, s) for s in stages)
+        return all(_succ(r, s) for s in stages)
 
     def tr_ok(r):
-        return all(trans(r, s) for s in stages[1:])
+        return all(_trans(r, s) for s in stages[1:])
 
     def autonomous(r):
         return wf_ok(r) and tr_ok(r) and not any(v == "failed_transition" for v in r.get("prompt_reason", {}).values())
 
-    events = Counter()
-    dominant = Counter()
+    return {
+        "success": success, "transition": transition,
+        "average": {"success": _average_rate(list(success.values()), list(succ_bg.values()), succ_ep, n_err),
+                    "transition": _average_rate(list(transition.values()), list(trans_bg.values()), trans_ep, n_err)},
+        "workflow_success": group_rate(_by_group(rows, wf_ok), n_err),
+        "all_transitions": group_rate(_by_group(rows, tr_ok), n_err) if len(stages) > 1 else None,
+        "autonomous_success": group_rate(_by_group(rows, autonomous), n_err),
+    }
+
+
+def _failure_counts(rows: list[dict], stages: list[str]) -> dict:
+    """Failure-type shares of all failure events and of each episode's first, and the events per stage."""
+    events, dominant = Counter(), Counter()
     per_stage: dict[str, dict] = {s: {"stage": Counter(), "transition": Counter(), "flags": Counter()} for s in stages}
     for r in rows:
         fails = _failures(r, stages)
@@ -249,39 +295,12 @@ def summarize(rows: list[dict], *, task: str | None = None, policy: str | None =
                 ps["flags"][f"transition:{f.get('reason')}"] += 1
         if fails:
             dominant[fails[0]["category"]] += 1
-    prompted = {s: sum(r.get("prompt_reason", {}).get(s) == "failed_transition" for r in rows) for s in stages}
-
-    summary = {
-        "schema": SUMMARY_SCHEMA,
-        "task": task, "policy": policy, "stages": stages,
-        "protocol": first.get("protocol"), "protocol_version": first.get("protocol_version"),
-        "checkpoint": first.get("checkpoint"), "env_id": first.get("env_id"), "task_version": first.get("task_version"),
-        "skipped": first.get("skipped", []),
-        "episodes": len(rows), "ok": len(ok), "groups": len({int(r["group"]) for r in rows}),
-        "errors": [{"group": r["group"], "trial": r["trial"], "seed": r["seed"],
-                    **{k: (r.get("error") or {}).get(k) for k in ("where", "type", "message")}} for r in errors],
-        "retried": sum(bool(r.get("earlier_errors")) for r in rows),
-        "success": success, "transition": transition,
-        "average": {"success": _average_rate(list(success.values()), list(succ_bg.values()), succ_ep, n_err),
-                    "transition": _average_rate(list(transition.values()), list(trans_bg.values()), trans_ep, n_err)},
-        "workflow_success": group_rate(by_group(wf_ok), n_err),
-        "all_transitions": group_rate(by_group(tr_ok), n_err) if len(stages) > 1 else None,
-        "autonomous_success": group_rate(by_group(autonomous), n_err),
-        "prompted": prompted,
+    return {
         "failure_types": _shares(events),
         "dominant_failure": _shares(dominant),
         "failure_events": {s: {"stage": dict(v["stage"]), "transition": dict(v["transition"]),
                                "flags": dict(v["flags"].most_common())} for s, v in per_stage.items()},
-        "roughness": _roughness(rows, stages),
-        "chamfer": _chamfer(rows),
-        "violations": _violations(rows, stages),
-        "process": _process(rows, stages),
-        "timing": {"wall_s_total": _round(sum(r.get("wall_s", 0.0) for r in rows)),
-                   "wall_s_mean": _round(_mean(r.get("wall_s", 0.0) for r in rows)),
-                   "steps_mean": _round(_mean(r.get("steps", 0) for r in rows)),
-                   "sim_time_s_mean": _round(_mean(r.get("sim_time_s") or 0.0 for r in rows))},
     }
-    return summary
 
 
 def _roughness(rows: list[dict], stages: list[str]) -> dict:
