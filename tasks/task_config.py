@@ -61,8 +61,41 @@ class StageSpec:
         return self.params[key]
 
 
+class StagesView:
+    """Read-only views of a task's stage table and clock, shared by :class:`TaskConfig` and the
+    published :class:`~.task_spec.TaskSpec` (both have ``stages`` and ``control_freq``)."""
+
+    stages: tuple[StageSpec, ...]
+    control_freq: int
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return 1.0 / self.control_freq
+
+    @property
+    def stage_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.stages)
+
+    @property
+    def stage_kinds(self) -> tuple[str, ...]:
+        return tuple(s.kind for s in self.stages)
+
+    @property
+    def process_stages(self) -> tuple[StageSpec, ...]:
+        """The polishing and chamfer stages (kinds in ``PROCESS_KINDS``), in workflow order."""
+        return tuple(s for s in self.stages if s.kind in PROCESS_KINDS)
+
+    def stage(self, name: str) -> StageSpec:
+        """The row of stage ``name``; an unknown name raises listing the valid ones."""
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise KeyError(f"no stage {name!r}; valid: {', '.join(self.stage_names)}")
+
+
 @dataclass(frozen=True)
-class TaskConfig:
+class TaskConfig(StagesView):
     """A parsed task file. Sections other than the stage table stay plain dicts (see the TOML)."""
 
     path: Path
@@ -73,15 +106,6 @@ class TaskConfig:
     sections: dict[str, dict[str, Any]]
     stages: tuple[StageSpec, ...]
     failure_rules: tuple[tuple[str, str], ...]
-
-    @property
-    def dt(self) -> float:
-        """Control period (s)."""
-        return 1.0 / self.control_freq
-
-    @property
-    def stage_names(self) -> tuple[str, ...]:
-        return tuple(s.name for s in self.stages)
 
     def __getitem__(self, section: str) -> dict[str, Any]:
         return self.sections[section]

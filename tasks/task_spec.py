@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from . import process_controller as pc
-from .task_config import DATA_DIR, PROCESS_KINDS, StageSpec, TaskConfig, load_task_config
+from .task_config import DATA_DIR, StagesView, StageSpec, TaskConfig, load_task_config
 
 #: short task names -> env ids (the ids the task modules register with gymnasium)
 TASK_ENV_IDS = {"coating": "CoatingPolishing-v1", "inner": "InnerCavityFinishing-v1"}
@@ -62,7 +62,7 @@ ACTION_LAYOUT = ActionLayout()
 
 
 @dataclass(frozen=True)
-class TaskSpec:
+class TaskSpec(StagesView):
     """The published facts of one task (see the module docstring)."""
 
     name: str
@@ -72,31 +72,6 @@ class TaskSpec:
     stages: tuple[StageSpec, ...]
     process: dict[str, Any]
     action: ActionLayout = ACTION_LAYOUT
-
-    @property
-    def dt(self) -> float:
-        """Control period, s."""
-        return 1.0 / self.control_freq
-
-    @property
-    def stage_names(self) -> tuple[str, ...]:
-        return tuple(s.name for s in self.stages)
-
-    @property
-    def stage_kinds(self) -> tuple[str, ...]:
-        return tuple(s.kind for s in self.stages)
-
-    @property
-    def process_stages(self) -> tuple[StageSpec, ...]:
-        """The polishing and chamfer stages (kinds in ``PROCESS_KINDS``), in workflow order."""
-        return tuple(s for s in self.stages if s.kind in PROCESS_KINDS)
-
-    def stage(self, name: str) -> StageSpec:
-        """The row of stage ``name``; an unknown name raises listing the valid ones."""
-        for s in self.stages:
-            if s.name == name:
-                return s
-        raise KeyError(f"task {self.name!r} has no stage {name!r}; valid: {', '.join(self.stage_names)}")
 
     @classmethod
     def from_config(cls, name: str, cfg: TaskConfig) -> "TaskSpec":
