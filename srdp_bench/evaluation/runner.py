@@ -17,14 +17,14 @@ the env it was built on. Keyword extras: ``workflow`` (stage names to run and me
 are jumped over), ``max_episode_steps``, ``policy_name``, ``meta`` (fields added to every row),
 ``on_row`` (called with each row as soon as it exists).
 
-Per episode (one env, ``num_envs == 1``):
+Per episode (one env, ``num_envs == 1``; :mod:`.episode` runs it and records its row):
 * ``env.reset(seed)``, ``policy.reset(seed)``; then ``policy.act(obs)`` / ``env.step`` until every
   workflow stage has been judged, or the env terminates or truncates.
 * Prompting (the paper's protocol for methods that cannot transition): when the env has judged
   the transition into the current stage as failed, the harness calls ``env.prompt_stage()``
   (entry state of that stage), then ``policy.on_prompt(stage)``, once per stage, and records it.
 * Simplified workflows: when the env's current stage is not in the workflow, the harness moves
-  the env to the next workflow stage and prompts its entry state (``skip_to_stage`` below).
+  the env to the next workflow stage and prompts its entry state (:func:`~srdp_bench.evaluation.episode.skip_to_stage`).
 * Constraint monitoring: at every step taken inside a polish/chamfer stage with the spindle
   commanded on, the executed command (the action after the env's own NaN->0 and box clipping)
   is checked against the stage's feasible set: force band, feed band, force and feed rate limits
