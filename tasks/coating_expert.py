@@ -19,7 +19,7 @@ import torch
 
 from . import cabin_scene
 from .expert_common import PAD_HOVER, PlanBase, ScriptedExpert
-from .polishing_env import LEFT_DOWN
+from .stage_kinds import LEFT_DOWN
 from .rotations import matrix_to_axis_angle, quat_to_matrix
 from .process_controller import (ACTION_DIM, I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, I_VACUUM, SL_P_LEFT,
                                  SL_P_RIGHT, SL_R_LEFT, SL_R_RIGHT)

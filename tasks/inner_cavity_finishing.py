@@ -42,7 +42,6 @@ burr heights and initial chamfer width, the true law's C and exponents, per-cell
 
 from __future__ import annotations
 
-import math
 
 import sapien
 import torch
@@ -50,9 +49,11 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
 from . import inner_scene
-from .polishing_env import (ENTRY_HOVER, GRIPPER_OPEN, LEFT_DOWN, N_SHARED_ACC, PolishingTaskEnv, frame_with_z)
-from .process_sim import ChamferRegion, RimChamferGeometry, SquareTopGeometry, SurfaceRegion, smooth_field
+from .inner_stages import ACC_WALL, BossStage, CavityStabiliseStage, ChamferStage, TransportStage
+from .polishing_env import PolishingTaskEnv
+from .process_sim import RimChamferGeometry
 from .rotations import quat_to_matrix
+from .stage_kinds import N_SHARED_ACC, N_SHARED_TIMERS
 from .task_config import load_task_config
 
 TASK_FILE = "inner"
@@ -60,10 +61,7 @@ _CFG = load_task_config(TASK_FILE)
 TASK_FLAGS = ("wall_collision", "transport_deviation", "burr_retained", "chamfer_insufficient", "non_uniform")
 TASK_RAW = ("transport_error", "transport_yaw_error", "transport_tilt", "burr_max", "chamfer_width_min",
             "chamfer_width_max", "chamfer_width_std", "wall_collision_steps")
-ACC_WALL = N_SHARED_ACC        # accumulator slot: steps with a wall collision in the current stage
-TIMER_REST = 2                 # timer slot: section resting on the cradle, released (s)
 CHAMFER_SELECT = 0.02          # m: disc face this close to a bevel centre line is located on the bevel
-ENTRY_ABOVE_PAD = 0.06         # m: open gripper above the pad at the stabilisation stage's entry
 WALL_LINKS = ("polish_head", "spindle_body", "panda_link7", "panda_link6")
 
 
@@ -76,8 +74,10 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
     TASK_FLAGS = TASK_FLAGS
     TASK_RAW = TASK_RAW
     WORKPIECE_POSE = "section_pose"
-    N_ACC = N_SHARED_ACC + 1
-    N_TIMERS = 3
+    N_ACC = N_SHARED_ACC + 1           # + inner_stages.ACC_WALL
+    N_TIMERS = N_SHARED_TIMERS + 1     # + inner_stages.TIMER_REST
+    STAGE_CLASSES = {"transport": TransportStage, "stabilise": CavityStabiliseStage, "chamfer": ChamferStage,
+                     "polish": BossStage}
     TASK_STATE = ("wall_steps", "wall_now")
 
     # ------------------------------------------------------------------ scene
@@ -101,17 +101,7 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         self.chamfer_geom = RimChamferGeometry(sec["opening_half"], sec["bevel_run"], sec["bevel_drop"], sec["wall_top"],
                                                ch["cell_span"],
                                                tuple(ch["points_per_edge"]), ch["point_spread"])
-
-        def region(st):
-            if st.kind == "chamfer":
-                return ChamferRegion("chamfer", self.chamfer_geom, tuple(st["band"]), st["cell_spacing"],
-                                     st["n_points"], self.num_envs, self.device,
-                                     cells=self.chamfer_geom.cells(st["cell_spacing"]),
-                                     removal_gain=st["removal_gain"], width_per_um=st["width_per_um"])
-            return SurfaceRegion("boss", SquareTopGeometry((0.0, 0.0), sec["boss_half"]), tuple(st["band"]),
-                                 cfg["process"]["cell_size"], st["n_points"], self.num_envs, self.device)
-
-        self._add_regions(region)
+        self._add_regions()
         N, d = self.num_envs, self.device
         self._pad_top = torch.tensor([[*sec["pad_center"], sec["pad_top"]]], device=d)   # local (1, 3)
         self.wall_steps = torch.zeros(N, device=d)     # episode count of steps with a wall collision
@@ -136,26 +126,6 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         self.section.set_root_angular_velocity(torch.zeros(n, 3, device=d))
         self.fixture.set_qpos(torch.zeros(n, 1, device=d))
         self.fixture.set_qvel(torch.zeros(n, 1, device=d))
-
-    def _initial_ra(self, region, st, ra_mean, g):
-        ra = super()._initial_ra(region, st, ra_mean, g)
-        if st.kind == "polish":   # milling marks: periodic ridges across section x, random phase
-            phase = float(torch.rand(1, generator=g)) * 2 * math.pi
-            marks = torch.sin(2 * math.pi * region.uv[:, 0].cpu() / st["milling_mark_pitch"] + phase).abs()
-            ra = ra * (1 + st["milling_mark_amplitude"] * (marks - 0.5))
-        return ra
-
-    def _init_region_extra(self, region, st, env, g):
-        if st.kind != "chamfer":
-            return
-        m = region.num_cells
-        lo, hi = st["burr_height"]
-        field = smooth_field(region.uv[:, :2].cpu(), 1, g, wavelength=0.05)[0]
-        burr = (lo + (hi - lo) * (0.5 + 0.35 * field)).clamp(lo, hi)
-        w_lo, w_hi = st["initial_width"]
-        width = w_lo + (w_hi - w_lo) * float(torch.rand(1, generator=g))
-        idx = torch.as_tensor([int(env)], device=self.device)
-        region.set_initial_edge(idx, burr.reshape(1, m).to(self.device), torch.full((1, m), width, device=self.device))
 
     # ------------------------------------------------------------------ geometry
     def _contact_pairs(self) -> dict[str, tuple]:
@@ -200,20 +170,15 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         self.wall_steps = self.wall_steps + self.wall_now
         self.acc[:, ACC_WALL] += self.wall_now
         bottom = self.pose_of(self.section_body).p[:, 2]
-        self._resting = torch.linalg.norm(forces["section_cradle"], dim=-1) >= st["rest_force"] * self._weight
-        lifted = (bottom > lay["stand_height"] + st["lift_clearance"]) & ~self._resting
-        self._released = (self.support_force < 1.0) & (wall < 0.5)
+        self.section_resting = torch.linalg.norm(forces["section_cradle"], dim=-1) >= st["rest_force"] * self._weight
+        lifted = (bottom > lay["stand_height"] + st["lift_clearance"]) & ~self.section_resting
+        self.section_released = (self.support_force < 1.0) & (wall < 0.5)
         activity[:, self._transport_idx] = lifted
 
     def _transport_stage(self):
         return self.cfg.stages[self._transport_idx]
 
-    def _task_completion(self, st, mine, dt):
-        ok = mine & self._resting & self._released
-        t = self.timers[:, TIMER_REST]
-        self.timers[:, TIMER_REST] = torch.where(ok, t + dt, torch.where(mine, 0.0, t))
-        return self.timers[:, TIMER_REST] >= st["hold_time"]
-
+    # ------------------------------------------------------------------ the fixture
     def fixture_target(self) -> Pose:
         """World pose (N) of the section's bottom centre when placed exactly on the fixture."""
         cp = self.cradle.pose
@@ -230,67 +195,18 @@ class InnerCavityFinishingEnv(PolishingTaskEnv):
         tilt = torch.acos(rel_R[:, 2, 2].clamp(-1.0, 1.0))
         return torch.linalg.norm(rel_p[:, :2], dim=-1), yaw, tilt
 
-    def _within_fixture_tolerance(self) -> torch.Tensor:
+    def within_fixture_tolerance(self) -> torch.Tensor:
         """(N,) the section's pose on the fixture is within the fixture's tolerances."""
         fix = self.cfg["fixture"]
         err, yaw, tilt = self.transport_error()
         return (err <= fix["pose_tolerance"]) & (yaw <= fix["yaw_tolerance"]) & (tilt <= fix["tilt_tolerance"])
 
-    def _evaluate_task_stage(self, st):
-        err, yaw, tilt = self.transport_error()
-        placed = self.timers[:, TIMER_REST] >= st["hold_time"]
-        within = self._within_fixture_tolerance()
-        flags = {"transport_deviation": ~(placed & within)}
-        raw = dict(transport_error=err, transport_yaw_error=yaw, transport_tilt=tilt)
-        return placed & within, flags, raw
-
-    def _evaluate_process_extra(self, st, region, flags, raw):
-        flags["wall_collision"] = self.acc[:, ACC_WALL] >= 2
-        raw["wall_collision_steps"] = self.acc[:, ACC_WALL].clone()
-        if st.kind != "chamfer":
-            return
-        w = region.width_points()
-        burr = region.burr().max(1).values
-        retained = (region.burr() > st["burr_limit"]).float().mean(1)
-        lo, hi = st["width_band"]
-        flags["burr_retained"] = retained > 1.0 - st["coverage_required"]
-        flags["chamfer_insufficient"] = w.min(1).values < lo
-        flags["over_polished"] = flags["over_polished"] | (w.max(1).values > hi)
-        flags["non_uniform"] = w.std(1) > st["width_std_limit"]
-        raw.update(burr_max=burr, chamfer_width_min=w.min(1).values, chamfer_width_max=w.max(1).values,
-                   chamfer_width_std=w.std(1))
-
-    # ------------------------------------------------------------------ prompting
-    def _region_entry(self, st):
-        hover = ENTRY_HOVER
-        if st.kind == "chamfer":
-            return self.chamfer_geom.point(0, -self.chamfer_geom.span + 0.012, hover)
-        b = 0.6 * self.cfg["section"]["boss_half"]
-        p = torch.tensor([[-b, -b, self.cfg["section"]["boss_top"] + hover]])
-        return p, torch.tensor([[0.0, 0.0, 1.0]])
-
-    def _place_on_fixture(self) -> None:
+    def place_on_fixture(self) -> None:
         """The section at rest at its nominal pose on the fixture (what a successful transport leaves)."""
         self.section.set_root_pose(self.fixture_target())
         self.section.set_root_linear_velocity(torch.zeros(1, 3))
         self.section.set_root_angular_velocity(torch.zeros(1, 3))
         self._sim_version += 1
-
-    def _prepare_process_entry(self, st) -> None:
-        """Before a prompted chamfer or boss stage: a section that is not on the fixture within its
-        tolerances (the workflow was skipped, or the transport went wrong) is put there."""
-        if not bool(self._within_fixture_tolerance()[0]):
-            self._place_on_fixture()
-
-    def _prompt_task_stage(self, st) -> None:
-        """Stabilisation: the section placed on the fixture at its nominal pose, both arms released,
-        the spindle retracted and the open gripper above the pad. Transport needs no entry state."""
-        if st.kind != "stabilise":
-            return
-        self._place_on_fixture()
-        self._teleport_tcp(1, self._retract_point(), frame_with_z(torch.tensor([[0.0, 0.0, -1.0]])))
-        above = self.to_world(self._pad_top.cpu()) + torch.tensor([[0.0, 0.0, ENTRY_ABOVE_PAD]])
-        self._teleport_tcp(0, above, LEFT_DOWN.unsqueeze(0), finger=GRIPPER_OPEN)
 
     # ------------------------------------------------------------------ obs / info
     def _object_poses(self):

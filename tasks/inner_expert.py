@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .expert_common import PAD_HOVER, PlanBase, ScriptedExpert
-from .polishing_env import LEFT_DOWN
+from .stage_kinds import LEFT_DOWN
 from .process_controller import (I_FEED, I_FORCE, I_GRIP, I_OMEGA, I_SPINDLE, SL_P_LEFT, SL_P_RIGHT, SL_R_LEFT,
                                  SL_R_RIGHT)
 from .robots import HEAD_THICKNESS
@@ -270,7 +270,7 @@ class InnerExpert(ScriptedExpert):
             p, yaw = over + (goal - over) * f, goal_yaw
             if f >= 1.0 and plan.phase == "t_carry":
                 self._go(plan, "t_lower")
-            if plan.phase == "t_lower" and (bool(self.env._resting[i]) or plan.t_phase > 1.5):
+            if plan.phase == "t_lower" and (bool(self.env.section_resting[i]) or plan.t_phase > 1.5):
                 self._go(plan, "t_release")
         return torch.tensor([*p.tolist(), yaw])
 

@@ -9,7 +9,8 @@ every task shares:
   with sensor noise, the feed from the disc face's displacement, the left arm's support force, and
   the vibration of the compliant mount that polishing load excites;
 * the true process on every surface region (``process_sim``) and the polishing accumulators;
-* the ``stabilise`` and ``polish``/``chamfer`` stage kinds: completion, quality checks and flags;
+* one stage object per row of the stage table (``tasks/stage_kinds.py``: completion, quality
+  checks and flags, entry states, each kind in its own class; the task's ``STAGE_CLASSES`` names them);
 * the stage tracker, info, observations, prompting entry states for process stages, and the task
   state saved in ``get_state_dict`` for replay.
 
@@ -39,8 +40,7 @@ Process mode = spindle on and F >= 0.5 N. The demos CLI records this layout in i
 Frames: "local" = the workpiece link's frame (``self.workpiece_link``), world z up, m.
 Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (bodies, regions,
 ``mount``/``mount_joint``/``workpiece_link``), ``_place_objects``, ``_contact_pairs``, ``_locate``,
-``_task_update``, ``_task_completion``, ``_evaluate_task_stage``, ``_prompt_task_stage``,
-``_object_poses``.
+``_task_update``, ``_object_poses``; its stage kinds are in its ``*_stages`` module.
 """
 
 from __future__ import annotations
@@ -60,38 +60,23 @@ from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from .arm_ik import ArmIK
 from .contact_meter import ContactMeter
-from .process_controller import ACTION_DIM, I_FORCE, I_VACUUM, ProcessController, action_bounds, sanitize
-from .process_sim import ProcessRates, RoughnessLaw, SurfaceRegion, smooth_field
+from .process_controller import ACTION_DIM, I_VACUUM, ProcessController, action_bounds, sanitize
+from .process_sim import ProcessRates, RoughnessLaw, SurfaceRegion
 from .rotations import matrix_to_quat, quat_to_matrix
+from .stage_kinds import LEFT_DOWN, N_SHARED_ACC, N_SHARED_TIMERS, ProcessStage, StageKind, frame_with_z
 from .stage_tracker import StageTracker
-from .task_config import PROCESS_KINDS, TaskConfig, load_task_config
+from .task_config import TaskConfig, load_task_config
 from .task_spec import TaskSpec
 
 SPINDLE_ON_RPM = 500.0     # rpm above which the spindle counts as running
 TOUCH_FORCE = 0.5          # N: measured force that counts as contact
 SUPPORT_NEAR_PAD = 0.05    # m: left TCP this close to the pad top counts as supporting
-ENTRY_HOVER = 0.04         # m: spindle TCP off the surface at a process stage's entry
 ENTRY_IK_PASSES = 4
-GRIPPER_OPEN = 0.04        # m per finger
-# Gripper pointing down, fingers closing along world x.
-LEFT_DOWN = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
 # Flags and raw signals the shared stage kinds report; tasks append their own.
 SHARED_FLAGS = ("edge_cut", "contact_unstable", "support_unstable", "over_polished", "roughness_out_of_band",
                 "under_covered")
 SHARED_RAW = ("coverage", "ra_logerr_max", "ra_logerr_min", "depth_max", "edge_cut_steps", "force_cv",
               "contact_loss", "vibration_max", "support_force", "mean_force", "mean_feed")
-# accumulator slots the shared kinds use (a task may use slots from N_SHARED_ACC on)
-ACC_ENGAGED, ACC_F, ACC_F2, ACC_LOST, ACC_CUT, ACC_VIB, ACC_SUP, ACC_SUP_N, ACC_FEED, ACC_POLISH = range(10)
-N_SHARED_ACC = 10
-TIMER_HOLD, TIMER_LEAVE = 0, 1
-
-
-def frame_with_z(z: torch.Tensor) -> torch.Tensor:
-    """(1, 3, 3) rotation whose z axis is ``z`` (1, 3) and whose x axis is as close to world x as possible."""
-    z = z / torch.linalg.norm(z, dim=-1, keepdim=True)
-    x = torch.tensor([[1.0, 0.0, 0.0]]) - z * z[:, :1]
-    x = x / torch.linalg.norm(x, dim=-1, keepdim=True)
-    return torch.stack([x, torch.linalg.cross(z, x), z], dim=-1)
 
 
 class PolishingTaskEnv(BaseEnv):
@@ -104,7 +89,9 @@ class PolishingTaskEnv(BaseEnv):
     TASK_FLAGS: tuple[str, ...] = ()
     TASK_RAW: tuple[str, ...] = ()
     N_ACC = N_SHARED_ACC
-    N_TIMERS = 2
+    N_TIMERS = N_SHARED_TIMERS
+    #: stage kind -> the class that runs a stage of that kind (``tasks/stage_kinds.py``); a task names all of its kinds
+    STAGE_CLASSES: dict[str, type[StageKind]] = {}
     TASK_STATE: tuple[str, ...] = ()   # extra tensor attributes saved in the task state
     WORKPIECE_POSE: str = ""   # key of the worked part's pose in the state observation (see state_layout)
 
@@ -121,6 +108,12 @@ class PolishingTaskEnv(BaseEnv):
             self.cfg = dataclasses.replace(self.cfg, stages=tuple(
                 dataclasses.replace(st, time_limit=float(stage_time_limit)) for st in self.cfg.stages))
         self.stage_names = self.cfg.stage_names
+        missing = sorted({st.kind for st in self.cfg.stages} - set(self.STAGE_CLASSES))
+        if missing:
+            raise ValueError(f"{type(self).__name__} has no stage class for kind(s) {', '.join(missing)} of "
+                             f"{self.cfg.path.name}; it runs: {', '.join(self.STAGE_CLASSES) or 'none'}")
+        #: one object per stage of the table, in workflow order (see tasks/stage_kinds.py)
+        self.stage_handlers: tuple[StageKind, ...] = tuple(self.STAGE_CLASSES[st.kind](self, st) for st in self.cfg.stages)
         flags = tuple(dict.fromkeys(SHARED_FLAGS + self.TASK_FLAGS))
         self.flag_names = ("out_of_order", "not_started", "timeout") + flags
         self._flags = flags
@@ -171,14 +164,15 @@ class PolishingTaskEnv(BaseEnv):
         self.arm_ik = [ArmIK(agent, agent.ee_link_name, agent.arm_joint_names) for agent in self.agent.agents]
         self.right.flange_stiffness = self.cfg["tool"]["flange_stiffness"]
 
-    def _add_regions(self, make_region) -> None:
-        """Build ``self.regions`` (name -> SurfaceRegion) for every process stage with ``make_region(stage)``."""
+    def _add_regions(self) -> None:
+        """Build ``self.regions`` (name -> SurfaceRegion) from every process stage (``build_region``), in
+        workflow order, and the task state; the end of a task's ``_load_scene``."""
         self.regions: dict[str, SurfaceRegion] = {}
         self.region_stage: dict[str, int] = {}
-        for st in self.cfg.stages:
-            if st.kind in PROCESS_KINDS:
-                self.regions[st["region"]] = make_region(st)
-                self.region_stage[st["region"]] = st.index
+        self._process_handlers = tuple(h for h in self.stage_handlers if isinstance(h, ProcessStage))
+        for h in self._process_handlers:
+            self.regions[h.st["region"]] = h.build_region()
+            self.region_stage[h.st["region"]] = h.index
         self._alloc_task_state()
 
     def _alloc_task_state(self):
@@ -191,6 +185,7 @@ class PolishingTaskEnv(BaseEnv):
         self.force_meas = z()                      # N, last measured normal force
         self.feed_meas = z()                       # m/s, achieved tangential speed over the surface
         self.support_force = z()                   # N, left gripper on the workpiece
+        self.holding = torch.zeros(N, dtype=torch.bool, device=d)      # gripper holds the pad this step
         self.press_mode = torch.zeros(N, dtype=torch.bool, device=d)   # gripper arm in joint-impedance press mode
         self.vib_hist = z(self.cfg["mount"]["vibration_window"])
         self.vibration = z()                       # m, workpiece vibration amplitude
@@ -309,14 +304,14 @@ class PolishingTaskEnv(BaseEnv):
         self.law_params[env_idx] = law.reshape(n, 4)
         ra_mean = np.asarray(rng.uniform(pr["initial_ra"][0], pr["initial_ra"][1], size=())).reshape(n)
         seeds = np.asarray(rng.randint(0, 2**31 - 1, size=())).reshape(n)
-        for k, (name, region) in enumerate(self.regions.items()):
-            st = self.cfg.stages[self.region_stage[name]]
+        for k, h in enumerate(self._process_handlers):
+            region = h.region
             ra0, noise = [], []
             for i in range(n):
                 g = torch.Generator().manual_seed(int(seeds[i]) + 7919 * k)
-                ra0.append(self._initial_ra(region, st, float(ra_mean[i]), g))
+                ra0.append(h.initial_ra(float(ra_mean[i]), g))
                 noise.append(torch.exp(pr["cell_noise"] * torch.randn(region.num_cells, generator=g)))
-                self._init_region_extra(region, st, env_idx[i], g)
+                h.init_region_extra(env_idx[i], g)
             region.reset(env_idx, torch.stack(ra0).to(d), torch.stack(noise).to(d))
         self.tracker.reset(env_idx)
         for t in (self.force_meas, self.feed_meas, self.support_force, self.press_mode, self.vib_hist, self.vibration,
@@ -328,14 +323,6 @@ class PolishingTaskEnv(BaseEnv):
         self.controller.reset(env_idx)
         self._sim_version += 1
         self._mount_at_rest = True
-
-    def _initial_ra(self, region: SurfaceRegion, st, ra_mean: float, g: torch.Generator) -> torch.Tensor:
-        """Initial Ra (M,) um of one env's region: the episode mean on a smooth random field."""
-        field = smooth_field(region.uv.cpu(), 1, g)[0]
-        return ra_mean * st.params.get("initial_ra_scale", 1.0) * (1 + self.cfg["process"]["initial_ra_field"] * field)
-
-    def _init_region_extra(self, region: SurfaceRegion, st, env: int, g: torch.Generator) -> None:
-        """Hook: draw region state beyond Ra (e.g. burrs) for one env (after its Ra and noise draws)."""
 
     # ------------------------------------------------------------------ geometry helpers
     def workpiece_frame(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -507,7 +494,7 @@ class PolishingTaskEnv(BaseEnv):
         # left support on the pad
         self.support_force = torch.linalg.norm(self._support_vector(forces), dim=-1)
         near_pad = torch.linalg.norm(self.to_local(self.pose_of(self.left.tcp).p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
-        holding = near_pad & (self.support_force > 1.0)
+        self.holding = near_pad & (self.support_force > 1.0)
         self._set_press_mode(near_pad)
         # workpiece vibration amplitude (m) at the excitation frequency over the last window of mount
         # displacement (see _lockin_rows): the mount's sag stepping when the disc touches down or the
@@ -517,30 +504,18 @@ class PolishingTaskEnv(BaseEnv):
         self.vibration = torch.linalg.norm(self.vib_hist @ self._vib_lockin, dim=-1)
         # --- process on each region
         activity = torch.zeros(N, len(self.cfg.stages), dtype=torch.bool, device=d)
-        activity[:, self._stab_idx] = holding
-        C, al, be, ga = self.law_params.unbind(1)
+        activity[:, self._stab_idx] = self.holding
+        law = self.law_params.unbind(1)
         polishing_any = torch.zeros(N, dtype=torch.bool, device=d)
         cur = self.tracker.stage
-        for name, region in self.regions.items():
-            st = cfg.stages[self.region_stage[name]]
-            uv = coords[name]
-            edge = region.geometry.edge_distance(uv)
-            in_region = (edge > -tool["head_radius"]) & (edge < st["band"][1] + tool["head_radius"])
-            polishing = touching & spinning & in_region
+        for h in self._process_handlers:
+            polishing = h.work(touching, spinning, coords[h.st["region"]], height, law, a)
             polishing_any |= polishing
-            activity[:, st.index] = polishing
-            if polishing.any():
-                w = region.patch_weights(uv, tool["head_radius"]) * polishing.unsqueeze(1).float()
-                ra_eq = self.law.ra_eq(self.force_meas, rpm, self.feed_meas.clamp(min=1e-4), C * st["stage_factor"],
-                                       al, be, ga)
-                region.polish(w, ra_eq.unsqueeze(1), self.force_meas, rpm, dt, self.rates)
-            mine = cur == st.index
-            engaged = mine & in_region & self.controller.process_mode & (height < 0.02)
-            self._accumulate_polish(mine, polishing, engaged, edge, st, a)
+            activity[:, h.index] = polishing
         self._task_update(a, forces, activity)
         self.activity = activity
         # --- completion of the current stage
-        complete = self._completion(cur, holding, dt)
+        complete = self._completion(cur, dt)
         self.tracker.step(activity, complete, self._evaluate_stage)
         ended_now = self.tracker.stage != cur
         if ended_now.any():
@@ -552,95 +527,18 @@ class PolishingTaskEnv(BaseEnv):
     def _task_update(self, a: torch.Tensor, forces: dict[str, torch.Tensor], activity: torch.Tensor) -> None:
         """Hook: measure the task's own stage kinds and set their columns of ``activity`` (N, S) in place."""
 
-    def _accumulate_polish(self, mine, polishing, engaged, edge, st, a):
-        if not bool(mine.any()):    # every term below is masked by ``mine``: nothing to add
-            return
-        acc = self.acc
-        e = engaged.float()
-        acc[:, ACC_ENGAGED] += e
-        acc[:, ACC_F] += e * self.force_meas
-        acc[:, ACC_F2] += e * self.force_meas**2
-        lost = engaged & (self.force_meas < 0.3 * a[:, I_FORCE])
-        acc[:, ACC_LOST] += lost.float()
-        cut = mine & polishing & (edge < st["edge_cut_distance"])
-        acc[:, ACC_CUT] += cut.float()
-        acc[:, ACC_VIB] = torch.where(mine & engaged, torch.maximum(acc[:, ACC_VIB], self.vibration), acc[:, ACC_VIB])
-        acc[:, ACC_FEED] += (mine & polishing).float() * self.feed_meas
-        acc[:, ACC_POLISH] += (mine & polishing).float()
-
-    def _completion(self, cur, holding, dt) -> torch.Tensor:
-        N = self.num_envs
-        complete = torch.zeros(N, dtype=torch.bool, device=self.device)
-        for st in self.cfg.stages:
-            mine = cur == st.index
-            if not mine.any():
-                continue
-            if st.kind == "stabilise":
-                lo, hi = st["support_force"]
-                inband = holding & (self.support_force >= lo) & (self.support_force <= hi)
-                t = self.timers[:, TIMER_HOLD]
-                self.timers[:, TIMER_HOLD] = torch.where(mine & inband, t + dt, torch.where(mine, 0.0, t))
-                self.acc[:, ACC_SUP] += (mine & holding).float() * self.support_force
-                self.acc[:, ACC_SUP_N] += (mine & holding).float()
-                complete |= mine & (self.timers[:, TIMER_HOLD] >= st["hold_time"])
-            elif st.kind in PROCESS_KINDS:
-                region = self.regions[st["region"]]
-                here = self.activity[:, st.index]
-                t = self.timers[:, TIMER_LEAVE]
-                self.timers[:, TIMER_LEAVE] = torch.where(mine & ~here & self.tracker.started[:, st.index], t + dt,
-                                                          torch.where(mine, 0.0, t))
-                covered = region.coverage(st["min_dwell"]) >= st["coverage_required"]
-                complete |= mine & covered & (self.timers[:, TIMER_LEAVE] >= st["leave_time"])
-            else:
-                complete |= mine & self._task_completion(st, mine, dt)
+    def _completion(self, cur: torch.Tensor, dt: float) -> torch.Tensor:
+        """(N,) the current stage ``cur`` (N,) of each env is complete (its stage object's rule)."""
+        complete = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        for h in self.stage_handlers:
+            mine = cur == h.index
+            if mine.any():
+                complete |= mine & h.completion(mine, dt)
         return complete
 
-    def _task_completion(self, st, mine: torch.Tensor, dt: float) -> torch.Tensor:
-        """Hook: (N,) completion of the current stage ``st`` of a task-specific kind (update its timers)."""
-        raise NotImplementedError(f"stage kind {st.kind!r} has no completion rule")
-
     def _evaluate_stage(self, s: int, mask: torch.Tensor):
-        st = self.cfg.stages[s]
-        flags, raw = {}, {}
-        acc = self.acc
-        if st.kind == "stabilise":
-            success = self.timers[:, TIMER_HOLD] >= st["hold_time"]
-            flags["support_unstable"] = ~success
-            raw["support_force"] = acc[:, ACC_SUP] / acc[:, ACC_SUP_N].clamp(min=1)
-        elif st.kind in PROCESS_KINDS:
-            region = self.regions[st["region"]]
-            cov = region.coverage(st["min_dwell"])
-            logerr = torch.log(region.ra_points() / st["target_ra"])
-            n_eng = acc[:, ACC_ENGAGED].clamp(min=1)
-            mean_f = acc[:, ACC_F] / n_eng
-            var_f = (acc[:, ACC_F2] / n_eng - mean_f**2).clamp(min=0)
-            cv = torch.sqrt(var_f) / mean_f.clamp(min=1e-6)
-            loss = acc[:, ACC_LOST] / n_eng
-            depth = region.depth.max(1).values
-            tol = st["log_tolerance"]
-            vib_limit = self.cfg.stages[self._stab_idx]["max_vibration"]
-            flags["under_covered"] = cov < st["coverage_required"]
-            flags["over_polished"] = (depth > st["depth_limit"]) | (logerr.min(1).values < -tol)
-            flags["roughness_out_of_band"] = logerr.abs().max(1).values > tol
-            flags["edge_cut"] = acc[:, ACC_CUT] >= 2
-            flags["contact_unstable"] = (cv > st["force_cv_limit"]) | (loss > st["contact_loss_limit"])
-            flags["support_unstable"] = acc[:, ACC_VIB] > vib_limit
-            raw.update(coverage=cov, ra_logerr_max=logerr.max(1).values, ra_logerr_min=logerr.min(1).values,
-                       depth_max=depth, edge_cut_steps=acc[:, ACC_CUT], force_cv=cv, contact_loss=loss,
-                       vibration_max=acc[:, ACC_VIB], mean_force=mean_f,
-                       mean_feed=acc[:, ACC_FEED] / acc[:, ACC_POLISH].clamp(min=1))
-            self._evaluate_process_extra(st, region, flags, raw)
-            success = ~torch.stack([flags[k] for k in flags], dim=0).any(dim=0)
-        else:
-            success, flags, raw = self._evaluate_task_stage(st)
-        return success, flags, raw
-
-    def _evaluate_process_extra(self, st, region: SurfaceRegion, flags: dict, raw: dict) -> None:
-        """Hook: add task-specific flags (failing the stage when set) and raw signals of a process stage."""
-
-    def _evaluate_task_stage(self, st) -> tuple[torch.Tensor, dict, dict]:
-        """Hook: (success (N,), flags, raw) at the end of a stage of a task-specific kind."""
-        raise NotImplementedError(f"stage kind {st.kind!r} has no evaluation")
+        """The tracker's evaluator: stage ``s``'s (success, flags, raw) from its stage object."""
+        return self.stage_handlers[s].evaluate()
 
     # ------------------------------------------------------------------ harness hooks
     def prompt_stage(self, env_idx: torch.Tensor | None = None) -> None:
@@ -649,9 +547,7 @@ class PolishingTaskEnv(BaseEnv):
         The paper prompts methods that cannot transition. Here the workflow already moved on when
         the previous stage ended, so the prompt marks the stage as reached by prompting, restarts
         its clock and accumulators, and moves the scene into the stage's entry configuration
-        (CPU backend, one env). Process stages (polish, chamfer): spindle TCP ``ENTRY_HOVER`` off
-        the region's path start, tool axis into the surface, spindle at the stage's preset speed
-        (the left arm stays where it is). Other kinds: see the task's ``_prompt_task_stage``.
+        (CPU backend, one env): the stage object's ``enter`` (``tasks/stage_kinds.py``).
         """
         mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         mask[slice(None) if env_idx is None else env_idx] = True
@@ -662,17 +558,7 @@ class PolishingTaskEnv(BaseEnv):
             return
         if self.gpu_sim_enabled:
             raise NotImplementedError("prompt_stage entry states are built on the CPU backend only")
-        st = self.cfg.stages[int(self.tracker.stage[0])]
-        if st.kind in PROCESS_KINDS:
-            self._prepare_process_entry(st)
-            p_l, n_l = self._region_entry(st)
-            n_w = self.to_world(n_l, vec=True)
-            self._teleport_tcp(1, self.to_world(p_l), frame_with_z(-n_w))
-            self.controller.spindle_rpm[:] = st["spindle_rpm"] if st.params.get("entry_spindle_on", False) else 0.0
-            if st.index > self._stab_idx:
-                self._press_pad()
-        else:
-            self._prompt_task_stage(st)
+        self.stage_handlers[int(self.tracker.stage[0])].enter()
         self._sim_version += 1
         self.ref_ready[:] = False
         self._init_refs()
@@ -718,28 +604,20 @@ class PolishingTaskEnv(BaseEnv):
         mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         mask[slice(None) if env_idx is None else env_idx] = True
         jumped = self.tracker.skip_to(mask, target)
-        for st in self.cfg.stages:
-            if st.kind in PROCESS_KINDS and bool(jumped[:, st.index].any()):
-                self.regions[st["region"]].finish_as_passed(jumped[:, st.index], st.params)
+        for h in self.stage_handlers:
+            h.finish_skipped(jumped[:, h.index])
         self.acc[mask] = 0
         self.timers[mask] = 0
         if int(target) < len(self.cfg.stages):
             self.prompt_stage(env_idx)
 
-    def _prepare_process_entry(self, st) -> None:
-        """Hook: put the scene in the state a successful previous stage leaves before a process stage's
-        entry (the inner task places a section that is not on its fixture)."""
-
-    def _region_entry(self, st) -> tuple[torch.Tensor, torch.Tensor]:
-        """Hook: local point (1, 3) ``ENTRY_HOVER`` off the start of ``st``'s path and the surface normal (1, 3)."""
-        raise NotImplementedError
-
-    def _prompt_task_stage(self, st) -> None:
-        """Hook: build the entry state of a stage of a task-specific kind (or nothing)."""
-
     def _retract_point(self) -> torch.Tensor:
         """(1, 3) world point where the spindle arm waits out of the way (above its own base)."""
         return torch.tensor([self.cfg["layout"]["right_base"]]) + torch.tensor([[0.45, 0.0, 0.33]])
+
+    def _retract_spindle(self) -> None:
+        """Entry-state helper: the spindle arm's TCP at ``_retract_point``, tool axis down."""
+        self._teleport_tcp(1, self._retract_point(), frame_with_z(torch.tensor([[0.0, 0.0, -1.0]])))
 
     def _teleport_tcp(self, arm: int, p_world: torch.Tensor, R_world: torch.Tensor, finger: float | None = None) -> None:
         """Put arm ``arm``'s TCP at p_world (1, 3) with rotation R_world (1, 3, 3) by IK, at rest.
