@@ -30,6 +30,9 @@ Rules that keep an observation out of the fit (documented in the file, counted i
 Every pass is stored in the file (commands, stage means, per-step medians, Ra, flags, residual), so
 ``--refit`` re-fits it with other ``--regressors`` or a higher ``--min-dose`` without the env.
 
+Modules: the passes (:mod:`srdp_bench.calibration_passes`, which runs the env), the fit
+(:mod:`srdp_bench.law_fit`), and here the configuration, the file, ``--check``, ``--refit`` and the CLI.
+
 ``--check`` compares a fitted file with the nominal law in the task data file (the paper's
 values: C * stage_factor per stage, alpha, beta, gamma) and exits 1 when an exponent differs by
 more than ``--check-tol``. The nominal law is read only here, never by the fit or by a policy.
@@ -46,7 +49,7 @@ import platform
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -55,6 +58,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 
 from srdp_bench.atomic_io import atomic_write_text  # noqa: E402
+from srdp_bench.calibration_passes import PassRecord, fit_records, judge, run_passes  # noqa: E402
+from srdp_bench.law_fit import LawFit, dose, format_fit  # noqa: E402
 from srdp_bench.process_model import CALIBRATION_FORMAT, CalibratedLaw, calibration_path  # noqa: E402
 
 # Seeds used elsewhere: the evaluation protocol (5001-5024), demonstrations (20001-23018) and the
@@ -72,7 +77,6 @@ DEFAULT_GRIDS = {
                   min_dose=1.2e6),
 }
 TASKS = tuple(DEFAULT_GRIDS)
-CALIBRATION_EPISODE_STEPS = 10_000   # cap of a pass episode; it ends when its process stages are judged, far sooner
 
 
 def _overlaps_reserved(first: int, last: int) -> list[tuple[int, int]]:
@@ -172,247 +176,6 @@ class CalibrateConfig:
         return n if self.max_episodes is None else min(n, self.max_episodes)
 
 
-def dose(F: float, v: float, omega: float) -> float:
-    """Preston dose index F omega / v (N rpm s / m): removal per unit path length, up to a constant."""
-    return F * omega / v
-
-
-def episode_plan(points: Sequence[tuple[float, float, float]], stages: Sequence[str], repeats: int = 1
-                 ) -> list[dict[str, tuple[float, float, float]]]:
-    """Overrides per episode such that every stage sees every point ``repeats`` times. Points are
-    ordered by feed; even-numbered stages walk the order forward, odd ones backward, so a slow pass
-    in one stage shares its episode with a fast pass in the next."""
-    order = sorted(points, key=lambda p: (p[1], p[0], p[2]))
-    plan = []
-    for _ in range(repeats):
-        for e in range(len(order)):
-            plan.append({st: order[e] if j % 2 == 0 else order[len(order) - 1 - e] for j, st in enumerate(stages)})
-    return plan
-
-
-# ----------------------------------------------------------------------------- the fit
-@dataclass
-class LawFit:
-    """Least-squares fit of the log-linear law. ``stderr`` are the classical OLS standard errors;
-    ``stderr_cluster`` the cluster-robust (CR1) ones with episodes as clusters (the stages of one
-    episode share its perturbed law), present when there are more clusters than parameters."""
-
-    alpha: float
-    beta: float
-    gamma: float
-    log_C: dict[str, float]
-    stderr: dict[str, float]
-    stderr_cluster: dict[str, float]
-    residuals: list[float]
-    r2: float
-    residual_std: float
-    n: int
-    dof: int
-
-    def params(self) -> dict[str, float]:
-        return dict(alpha=self.alpha, beta=self.beta, gamma=self.gamma, **{f"log_C[{k}]": v for k, v in self.log_C.items()})
-
-
-def fit_log_linear(stage: Sequence[str], F, omega, v, log_ra, refs: tuple[float, float, float],
-                   stages: Sequence[str] | None = None, clusters: Sequence | None = None) -> LawFit:
-    """Fit ``log_ra = log C_stage + alpha log(F/F_ref) + beta log(omega/omega_ref) + gamma log(v/v_ref)``.
-
-    ``stage`` names each observation's stage (``stages`` fixes the coefficient order; default: order
-    of appearance); F (N), omega (rpm), v (m/s), log_ra (natural log of um) are 1-D of one length.
-    Raises ValueError on a rank-deficient design (e.g. one level of a variable) or no residual dof.
-    """
-    stage = [str(s) for s in stage]
-    stages = list(dict.fromkeys(stage)) if stages is None else [str(s) for s in stages]
-    unknown = sorted(set(stage) - set(stages))
-    if unknown:
-        raise ValueError(f"observations of stages {unknown} not in {stages}")
-    F, omega, v, y = (np.asarray(a, dtype=float).reshape(-1) for a in (F, omega, v, log_ra))
-    n = len(stage)
-    if not (len(F) == len(omega) == len(v) == len(y) == n):
-        raise ValueError("stage, F, omega, v and log_ra must have one length")
-    if not (np.all(F > 0) and np.all(omega > 0) and np.all(v > 0) and np.all(np.isfinite(y))):
-        raise ValueError("F, omega, v must be positive and log_ra finite")
-    S = len(stages)
-    X = np.zeros((n, S + 3))
-    idx = np.array([stages.index(s) for s in stage])
-    X[np.arange(n), idx] = 1.0
-    X[:, S] = np.log(F / refs[0])
-    X[:, S + 1] = np.log(omega / refs[1])
-    X[:, S + 2] = np.log(v / refs[2])
-    p = S + 3
-    if np.linalg.matrix_rank(X) < p:
-        raise ValueError(f"rank-deficient design ({n} observations, {p} parameters): every stage needs "
-                         "observations and F, omega and v need at least two levels that are not collinear")
-    if n <= p:
-        raise ValueError(f"{n} observations cannot fit {p} parameters with residual degrees of freedom")
-    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
-    resid = y - X @ coef
-    rss = float(resid @ resid)
-    dof = n - p
-    s2 = rss / dof
-    XtX_inv = np.linalg.inv(X.T @ X)
-    se = np.sqrt(np.diag(XtX_inv) * s2)
-    names = [f"log_C[{s}]" for s in stages] + ["alpha", "beta", "gamma"]
-    se_cl: dict[str, float] = {}
-    if clusters is not None:
-        groups = list(dict.fromkeys(clusters))
-        G = len(groups)
-        if G > p:
-            meat = np.zeros((p, p))
-            cl = np.asarray(list(clusters), dtype=object)
-            for g in groups:
-                m = cl == g
-                sg = X[m].T @ resid[m]
-                meat += np.outer(sg, sg)
-            corr = G / (G - 1) * (n - 1) / (n - p)
-            cov = XtX_inv @ meat @ XtX_inv * corr
-            se_cl = dict(zip(names, np.sqrt(np.clip(np.diag(cov), 0, None)).tolist()))
-    tss = float(((y - y.mean()) ** 2).sum())
-    return LawFit(alpha=float(coef[S]), beta=float(coef[S + 1]), gamma=float(coef[S + 2]),
-                  log_C={s: float(coef[i]) for i, s in enumerate(stages)}, stderr=dict(zip(names, se.tolist())),
-                  stderr_cluster=se_cl, residuals=resid.tolist(), r2=1.0 - rss / tss if tss > 0 else float("nan"),
-                  residual_std=math.sqrt(s2), n=n, dof=dof)
-
-
-# ----------------------------------------------------------------------------- the passes
-@dataclass
-class PassRecord:
-    """One process stage of one calibration episode (units N, m/s, rpm, um, s)."""
-
-    episode: int
-    seed: int
-    stage: str
-    F_cmd: float
-    v_cmd: float
-    omega_cmd: float
-    F: float = float("nan")          # achieved mean normal force while engaged (stage signal)
-    v: float = float("nan")          # achieved mean feed while polishing (stage signal)
-    F_med: float = float("nan")      # median of the per-step force over the stage's polishing steps
-    v_med: float = float("nan")      # median of the per-step feed over those steps
-    omega: float = float("nan")      # mean spindle speed over the stage's polishing steps
-    log_ra: float = float("nan")     # mean over measurement points of log Ra at the stage's end
-    log_ra_std: float = float("nan")  # std over the points
-    ra_initial: float = float("nan")  # mean Ra at the points at reset (diagnostic)
-    n_points: int = 0
-    coverage: float = float("nan")
-    duration: float = 0.0            # s the stage was current
-    done: bool = False
-    flags: list[str] = field(default_factory=list)
-    included: bool = False
-    reason: str = ""                 # why it is out of the fit ("" when included)
-
-
-def _judge(rec: PassRecord, min_dose: float = 0.0) -> None:
-    if not rec.done:
-        rec.reason = "stage did not end within the episode"
-    elif "timeout" in rec.flags:
-        rec.reason = "stage ended by timeout"
-    elif "under_covered" in rec.flags:
-        rec.reason = "stage ended under-covered"
-    elif not (rec.F > 0 and rec.v > 0 and rec.omega > 0 and rec.F_med > 0 and rec.v_med > 0
-              and math.isfinite(rec.log_ra)):
-        rec.reason = "no polishing measured"
-    elif dose(rec.F_cmd, rec.v_cmd, rec.omega_cmd) < min_dose:
-        rec.reason = f"dose below min_dose {min_dose:g}"
-    else:
-        rec.reason = ""
-    rec.included = rec.reason == ""
-
-
-def run_passes(cfg: CalibrateConfig, log=print) -> tuple[list[PassRecord], dict]:
-    """Run the planned episodes; returns the per-stage records and env facts (version, refs, stages)."""
-    import gymnasium as gym
-    import torch
-
-    import srdp_bench.tasks  # noqa: F401  (registers the envs)
-    from srdp_bench.tasks import TASK_ENV_IDS, make_expert
-    from srdp_bench.tasks.task_config import PROCESS_KINDS
-
-    torch.set_num_threads(cfg.threads)
-    # no stage of a pass may end on the clock before the expert finishes it, nor the episode on its cap
-    env = gym.make(TASK_ENV_IDS[cfg.task], obs_mode="state", sim_backend="physx_cpu", render_backend="none",
-                   stage_time_limit=cfg.stage_time_limit, max_episode_steps=CALIBRATION_EPISODE_STEPS)
-    u = env.unwrapped
-    proc = [st for st in u.cfg.stages if st.kind in PROCESS_KINDS]
-    names = [st.name for st in proc]
-    plan = episode_plan(cfg.grid(), names, cfg.repeats)[: cfg.num_episodes()]
-    raw_names, flag_names = list(u.raw_names), list(u.tracker.flag_names)
-    records: list[PassRecord] = []
-    try:
-        for e, overrides in enumerate(plan):
-            seed = cfg.seed + e
-            t0 = time.perf_counter()
-            obs, info = env.reset(seed=seed)
-            expert = make_expert(u, seed=seed, process_override=overrides)
-            recs = {st.name: PassRecord(episode=e, seed=seed, stage=st.name, F_cmd=overrides[st.name][0],
-                                        v_cmd=overrides[st.name][1], omega_cmd=overrides[st.name][2]) for st in proc}
-            ra0 = {st.name: info[f"ra_points_{st['region']}"][0].double() for st in proc}
-            rpm_sum = {n: 0.0 for n in names}
-            rpm_n = {n: 0 for n in names}
-            f_steps = {n: [] for n in names}
-            v_steps = {n: [] for n in names}
-            steps = 0
-            while True:
-                obs, _, term, trunc, info = env.step(expert.act(obs, info))
-                steps += 1
-                cur = int(info["stage"][0])
-                for st in proc:
-                    rec = recs[st.name]
-                    if rec.done:
-                        continue
-                    if cur == st.index:
-                        rec.duration += u.cfg.dt
-                        if bool(info["activity"][0, st.index]):
-                            rpm_sum[st.name] += float(info["spindle_rpm"][0])
-                            rpm_n[st.name] += 1
-                            f_steps[st.name].append(float(info["force"][0]))
-                            v_steps[st.name].append(float(info["feed"][0]))
-                    if bool(info["stage_done"][0, st.index]):
-                        rec.done = True
-                        sig = dict(zip(raw_names, info["stage_signals"][0, st.index].tolist()))
-                        rec.flags = [f for f, on in zip(flag_names, info["stage_flags"][0, st.index].tolist()) if on]
-                        ra = info[f"ra_points_{st['region']}"][0].double()
-                        rec.F, rec.v = float(sig["mean_force"]), float(sig["mean_feed"])
-                        rec.coverage = float(sig["coverage"])
-                        rec.omega = rpm_sum[st.name] / rpm_n[st.name] if rpm_n[st.name] else float("nan")
-                        if f_steps[st.name]:
-                            rec.F_med = float(np.median(f_steps[st.name]))
-                            rec.v_med = float(np.median(v_steps[st.name]))
-                        lr = torch.log(ra.clamp(min=1e-9))
-                        rec.log_ra, rec.log_ra_std = float(lr.mean()), float(lr.std()) if len(lr) > 1 else 0.0
-                        rec.ra_initial, rec.n_points = float(ra0[st.name].mean()), int(len(ra))
-                if all(r.done for r in recs.values()) or bool(term.any()) or bool(trunc.any()):
-                    break
-            for rec in recs.values():
-                _judge(rec, cfg.min_dose)
-                records.append(rec)
-            if not cfg.quiet:
-                parts = [f"{r.stage}: cmd F={r.F_cmd:g} v={r.v_cmd:g} w={r.omega_cmd:g} -> F={r.F:.2f} v={r.v:.4f} "
-                         f"w={r.omega:.0f} Ra={math.exp(r.log_ra) if math.isfinite(r.log_ra) else float('nan'):.3f}"
-                         + ("" if r.included else f" [out: {r.reason}]") for r in recs.values()]
-                log(f"[{e + 1}/{len(plan)}] seed {seed} {steps} steps {time.perf_counter() - t0:.1f} s | "
-                    + " | ".join(parts), flush=True)
-        facts = dict(env_id=TASK_ENV_IDS[cfg.task], task_version=str(u.cfg.version), stages=names,
-                     refs=(float(u.law.F_ref), float(u.law.omega_ref), float(u.law.v_ref)),
-                     max_episode_steps=CALIBRATION_EPISODE_STEPS)
-    finally:
-        env.close()
-    return records, facts
-
-
-def fit_records(records: Sequence[PassRecord], stages: Sequence[str], refs, regressors: str = "achieved") -> LawFit:
-    """Fit the included records (``regressors``: achieved means, per-step medians or the commands)."""
-    use = [r for r in records if r.included]
-    if regressors == "achieved":
-        F, w, v = [r.F for r in use], [r.omega for r in use], [r.v for r in use]
-    elif regressors == "median":
-        F, w, v = [r.F_med for r in use], [r.omega for r in use], [r.v_med for r in use]
-    else:
-        F, w, v = [r.F_cmd for r in use], [r.omega_cmd for r in use], [r.v_cmd for r in use]
-    return fit_log_linear([r.stage for r in use], F, w, v, [r.log_ra for r in use], refs, stages=stages,
-                          clusters=[r.episode for r in use])
-
-
 # ----------------------------------------------------------------------------- the file
 def _git_commit() -> str | None:
     import subprocess
@@ -503,17 +266,6 @@ def write_atomic(path: Path, doc: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- reports
-def format_fit(fit: LawFit, wall_s: float | None = None) -> str:
-    lines = [f"fit: n={fit.n} dof={fit.dof} R^2={fit.r2:.4f} residual std={fit.residual_std:.4f} (log Ra)"]
-    for k, val in fit.params().items():
-        se, sc = fit.stderr.get(k, float("nan")), fit.stderr_cluster.get(k, float("nan"))
-        extra = f" exp={math.exp(val):.4f}" if k.startswith("log_C") else ""
-        lines.append(f"  {k:40s} {val:+.4f}  se {se:.4f}  se(cluster) {sc:.4f}{extra}")
-    if wall_s is not None:
-        lines.append(f"wall time {wall_s:.1f} s")
-    return "\n".join(lines)
-
-
 def nominal_law(task: str) -> dict[str, float]:
     """The task file's nominal law (the paper's values): alpha, beta, gamma, log_C[<stage>]."""
     from srdp_bench.tasks.task_config import PROCESS_KINDS, load_task_config
@@ -561,7 +313,7 @@ def refit_file(cfg: CalibrateConfig, argv: Sequence[str] | None = None, log=prin
     known = set(PassRecord.__dataclass_fields__)
     records = [PassRecord(**{k: v for k, v in row.items() if k in known}) for row in doc["passes"]]
     for r in records:
-        _judge(r, cfg.min_dose)
+        judge(r, cfg.min_dose)
     stages = list(law.log_C)
     fit = fit_records(records, stages, (law.F_ref, law.omega_ref, law.v_ref), cfg.regressors)
     resid = iter(fit.residuals)

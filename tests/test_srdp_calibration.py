@@ -1,5 +1,5 @@
 """Calibration: the least-squares fit, the CLI config, the calibration file and its reader
-(srdp_bench.calibrate, srdp_bench.process_model)."""
+(srdp_bench.calibrate, .calibration_passes, .law_fit, srdp_bench.process_model)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import pytest
 import torch
 
 from srdp_bench import calibrate as cal
+from srdp_bench import calibration_passes as passes
+from srdp_bench import law_fit
 from srdp_bench.process_model import (CalibratedLaw, CalibrationFileError, ProcessModel, calibration_path,
                                       process_stages)
 from srdp_bench.tasks.task_config import load_task_config
@@ -46,7 +48,7 @@ def _synthetic(alpha=-0.16, beta=-0.28, gamma=0.33, log_C=(0.0, 0.06), noise=0.0
 
 def test_fit_recovers_known_exponents_exactly_without_noise():
     s, F, w, v, y = _synthetic()
-    fit = cal.fit_log_linear(s, F, w, v, y, (10.0, 2000.0, 0.04), stages=["a", "b"])
+    fit = law_fit.fit_log_linear(s, F, w, v, y, (10.0, 2000.0, 0.04), stages=["a", "b"])
     assert (fit.alpha, fit.beta, fit.gamma) == pytest.approx((-0.16, -0.28, 0.33), abs=1e-10)
     assert fit.log_C == pytest.approx({"a": 0.0, "b": 0.06}, abs=1e-10)
     assert fit.r2 == pytest.approx(1.0) and fit.residual_std < 1e-10
@@ -56,7 +58,7 @@ def test_fit_recovers_known_exponents_exactly_without_noise():
 def test_fit_recovers_known_exponents_from_noisy_data(seed):
     truth = dict(alpha=-0.11, beta=-0.22, gamma=0.29)
     s, F, w, v, y = _synthetic(**truth, log_C=(math.log(0.82 * 1.15), math.log(0.82)), noise=0.05, seed=seed)
-    fit = cal.fit_log_linear(s, F, w, v, y, (10.0, 2000.0, 0.04), stages=["a", "b"],
+    fit = law_fit.fit_log_linear(s, F, w, v, y, (10.0, 2000.0, 0.04), stages=["a", "b"],
                              clusters=list(range(len(s))))
     for k, val in truth.items():
         assert abs(getattr(fit, k) - val) <= 4 * fit.stderr[k], (k, getattr(fit, k), fit.stderr[k])
@@ -69,15 +71,15 @@ def test_fit_recovers_known_exponents_from_noisy_data(seed):
 def test_fit_rejects_a_rank_deficient_design():
     s, F, w, v, y = _synthetic()
     with pytest.raises(ValueError, match="rank-deficient"):
-        cal.fit_log_linear(s, F, np.full_like(w, 2000.0), v, y, (10.0, 2000.0, 0.04))
+        law_fit.fit_log_linear(s, F, np.full_like(w, 2000.0), v, y, (10.0, 2000.0, 0.04))
     with pytest.raises(ValueError, match="not in"):
-        cal.fit_log_linear(s, F, w, v, y, (10.0, 2000.0, 0.04), stages=["a"])
+        law_fit.fit_log_linear(s, F, w, v, y, (10.0, 2000.0, 0.04), stages=["a"])
 
 
 def test_config_defaults_validation_and_seed_ranges():
     cfg = cal.CalibrateConfig(task="coating")
     assert cfg.out == calibration_path("coating")
-    assert all(cal.dose(*p) >= cfg.min_dose for p in cfg.grid())
+    assert all(law_fit.dose(*p) >= cfg.min_dose for p in cfg.grid())
     assert len(cfg.grid()) < len(cfg.full_grid())            # the dose rule plans some points out
     with pytest.raises(ValueError, match="reserved"):
         cal.CalibrateConfig(task="coating", seed=5001)
@@ -100,7 +102,7 @@ def test_cli_rejects_bad_options_without_running():
 
 def test_episode_plan_gives_every_stage_every_point_and_pairs_slow_with_fast():
     pts = [(10.0, v, 2000.0) for v in (0.01, 0.02, 0.03, 0.04)]
-    plan = cal.episode_plan(pts, ["s1", "s2"], repeats=2)
+    plan = passes.episode_plan(pts, ["s1", "s2"], repeats=2)
     assert len(plan) == 8
     for stage in ("s1", "s2"):
         assert sorted(ep[stage] for ep in plan) == sorted(pts * 2)
@@ -258,7 +260,7 @@ def test_refit_switches_regressors_without_the_env(tmp_path):
 @pytest.mark.slow
 def test_one_calibration_episode_records_sane_passes():
     cfg = cal.CalibrateConfig(task="coating", max_episodes=1, quiet=True)
-    records, facts = cal.run_passes(cfg)
+    records, facts = passes.run_passes(cfg)
     assert facts["task_version"] == load_task_config("coating").version
     assert [r.stage for r in records] == ["square_hole_polishing", "circular_hole_polishing"]
     for r in records:

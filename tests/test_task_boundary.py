@@ -21,7 +21,7 @@ PUBLIC_ENV_API = frozenset({
 
 #: tools on the task side of the boundary: they drive the simulator's process or the expert
 TASK_SIDE_TOOLS = {
-    "srdp_bench/calibrate.py": "fits the roughness law to passes it runs through the env's process model",
+    "srdp_bench/calibration_passes.py": "runs the calibration passes through the env's process model",
     "srdp_bench/tolerance.py": "perturbs the scripted expert's commands inside the env",
     "srdp_bench/relabel.py": "lets the scripted expert label the states a policy drives the env into",
 }
