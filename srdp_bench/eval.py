@@ -20,13 +20,12 @@ writable, or holding an earlier run without ``--resume``/``--overwrite``), a cor
 a resume that does not match (the message lists what differs), ``--video`` without a render
 device, or ``--executor ray`` without Ray installed. Ctrl-C stops the run with the
 rows written so far kept (exit status 130).
-Everything else lives in :mod:`srdp_bench.evaluation`; the user guide is ``docs/evaluation.md``.
+Building and running the runs is :mod:`srdp_bench.evaluation.launch`; everything else lives in
+:mod:`srdp_bench.evaluation`. The user guide is ``docs/evaluation.md``.
 """
 
 from __future__ import annotations
 
-import functools
-import importlib
 import json
 import sys
 import time
@@ -36,7 +35,9 @@ from typing import Optional
 
 import tyro
 
-ABLATION_POLICIES = ("srdp", "srdp-no-stage", "srdp-no-rough", "srdp-no-feas")
+from srdp_bench.evaluation import launch as L
+from srdp_bench.evaluation.launch import UsageError, say
+
 EXECUTORS = ("local", "ray")
 
 
@@ -77,7 +78,8 @@ class EvalConfig:
     compare: Optional[str] = None
     """comma-separated policies: run (or read) each under --out/<policy>/ and write comparison tables/plots"""
     ablation: bool = False
-    """the ablation study: protocol ablation and, unless --compare is given, srdp and its three ablations"""
+    """the ablation study: protocol ablation and, unless --compare is given, the policies that protocol names
+    (the shipped file: srdp and its three ablations)"""
     prompting: bool = True
     """prompt the next stage after a failed transition (the paper's protocol)"""
     progress: bool = True
@@ -100,10 +102,6 @@ class MergeConfig:
     """write PNG figures"""
 
 
-class UsageError(Exception):
-    """Bad input: printed as ``error: ...``, exit status 2."""
-
-
 def _checkpoints(text: str | None, tasks: list[str]) -> dict[str, str | None]:
     if not text:
         return dict.fromkeys(tasks)
@@ -118,163 +116,10 @@ def _checkpoints(text: str | None, tasks: list[str]) -> dict[str, str | None]:
     return out
 
 
-def _say(text: str) -> None:
-    print(text, flush=True)
-
-
-def _child_args(cfg: EvalConfig, policy: str, out: Path, protocol: str, retry: int) -> list[str]:
-    args = ["--policy", policy, "--task", cfg.task, "--protocol", protocol, "--out", str(out), "--resume",
-            "--no-progress", "--workers", "1", "--no-plots", "--retry-errors", str(retry)]
-    if cfg.protocol_file:
-        args += ["--protocol-file", str(cfg.protocol_file)]
-    if cfg.quick:
-        args.append("--quick")
-    if cfg.seeds is not None:
-        args += ["--seeds", cfg.seeds]
-    if cfg.checkpoint:
-        args += ["--checkpoint", cfg.checkpoint]
-    if not cfg.prompting:
-        args.append("--no-prompting")
-    if cfg.plugin:
-        args += ["--plugin", *cfg.plugin]
-    if cfg.video:
-        args += ["--video", str(cfg.video)]
-    return args
-
-
-def _import_plugins(mods) -> None:
-    """Import each ``--plugin`` module (:class:`UsageError` naming the one that fails)."""
-    for mod in mods:
-        try:
-            importlib.import_module(mod)
-        except KeyboardInterrupt:
-            raise
-        except BaseException as exc:  # noqa: BLE001 - sys.exit in a plugin included
-            raise UsageError(f"--plugin {mod!r} failed to import: {type(exc).__name__}: {exc}") from None
-
-
-def _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError):
-    """The policy for run ``sp`` in ``env`` (after checking the run's workflow against the env)."""
-    from srdp_bench.evaluation.runner import TaskInfo
-
-    try:
-        TaskInfo.from_env(sp.task, env).workflow_indices(sp.workflow)
-    except ValueError as exc:
-        raise UsageError(f"protocol {sp.protocol.name!r}, task {sp.task!r}: {exc}") from None
-    try:
-        policy = make_policy(name, env, sp.task, sp.checkpoint)
-        sp.loaded_checkpoint = getattr(policy, "checkpoint_path", None)   # run.json records its SHA-256
-        return policy
-    except UnknownPolicyError as exc:
-        raise UsageError(str(exc)) from None
-    except (PolicyLoadError, FileNotFoundError) as exc:
-        raise UsageError(f"cannot load policy {name!r}: {exc}") from None
-    except KeyboardInterrupt:
-        raise
-    except BaseException as exc:  # noqa: BLE001 - e.g. no expert for this task, a checkpoint given to it, sys.exit
-        raise UsageError(f"cannot build policy {name!r} for task {sp.task!r}: {type(exc).__name__}: {exc}") from None
-
-
-def _check_builds(name: str, specs) -> None:
-    """Build (and close) each run's env and policy here, so that a bad checkpoint or workflow fails
-    before any worker starts."""
-    from srdp_bench.evaluation.runner import make_task_env
-    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, make_policy
-
-    for sp in specs:
-        env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
-        try:
-            _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError)
-        finally:
-            env.close()
-
-
-def _actor_build(name: str, plugins: tuple[str, ...], sp):
-    """``(env, policy)`` of run ``sp`` on a Ray actor, built as in this process (the plugins imported
-    first); :class:`UsageError` with a one-line message when they do not build."""
-    from srdp_bench.evaluation.runner import make_task_env
-    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, make_policy
-
-    _import_plugins(plugins)
-    try:
-        env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
-    except Exception as exc:  # noqa: BLE001 - told to the driver in one line
-        raise UsageError(f"cannot make the env of task {sp.task!r}: {type(exc).__name__}: {exc}") from None
-    try:
-        return env, _build_policy(name, env, sp, make_policy, UnknownPolicyError, PolicyLoadError)
-    except BaseException:
-        env.close()
-        raise
-
-
-def _run_on_ray(cfg: EvalConfig, specs: dict, *, resume: bool, retry: int) -> None:
-    """Every policy's planned episodes on Ray actors (:mod:`srdp_bench.evaluation.ray_executor`); the
-    rows go to each run's ``episodes.jsonl``, sorted into protocol order at the end as after ``--workers``."""
-    from srdp_bench.evaluation import ray_executor as RX
-    from srdp_bench.evaluation import rows as R
-    from srdp_bench.evaluation import session as S
-
-    work = {p: [sp for sp in sps if S.todo(sp, resume=resume, retry_errors=retry)] for p, sps in specs.items()}
-    for p, sps in specs.items():
-        if resume and not work[p]:
-            for sp in sps:
-                S.prepare(sp, resume=True)
-    if not any(work.values()):
-        return
-    for p, runs in work.items():
-        _check_builds(p, runs)       # fail here, before the cluster and in no actor, on a bad checkpoint or workflow
-    try:
-        with RX.cluster(cfg.ray_address) as ray:
-            for p, runs in work.items():
-                if not runs:
-                    continue
-                for sp in specs[p]:
-                    S.prepare(sp, resume=resume, overwrite=cfg.overwrite)
-                build = functools.partial(_actor_build, p, tuple(cfg.plugin))
-                for sp in runs:
-                    missing = S.todo(sp, resume=resume, retry_errors=retry)
-                    with RX.ActorPool(ray, sp, build, cfg.workers, progress=cfg.progress) as pool:
-                        S.run_spec_with(sp, pool.run, missing, sp.run_dir / R.ROWS_FILE, retry_errors=retry)
-                    R.merge_dir(sp.run_dir)
-                    if pool.lost:
-                        _say(f"{sp.run_dir}: {pool.lost} Ray actor(s) died during an episode (their episodes' "
-                             f"rows list them in earlier_errors)")
-    except RX.RayExecutorError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def _to_record(sp, missing, n: int) -> list:
-    from srdp_bench.evaluation.video import episodes_to_record
-
-    return episodes_to_record(sp.episodes, missing, n)
-
-
-def _run_recorded(sp, policy, env, missing, target, record, *, progress: bool, retry: int) -> None:
-    """``run_spec`` through an :class:`~srdp_bench.evaluation.video.EpisodeRecorder` around ``env``
-    that records the episodes ``record`` into ``<run dir>/videos/`` (an unfinished one is dropped)."""
-    from srdp_bench.evaluation import session as S
-    from srdp_bench.evaluation.video import VIDEO_DIR, EpisodeRecorder
-
-    rec = EpisodeRecorder(env, sp.run_dir / VIDEO_DIR, record)
-    try:
-        S.run_spec(sp, policy, rec, missing, target, progress=progress, retry_errors=retry)
-        rec.finish()
-    except BaseException:
-        rec.discard()
-        raise
-    finally:
-        if rec.saved:
-            shown = ", ".join(str(v) for v in rec.saved)
-            _say(f"wrote {len(rec.saved)} video(s): {shown}")
-
-
-def run_main(cfg: EvalConfig) -> int:
+def _protocol(cfg: EvalConfig):
+    """The protocol, the ``--seeds`` override (or None) and the ``--shard`` (or None)."""
     from srdp_bench.evaluation import protocol as P
-    from srdp_bench.evaluation import rows as R
-    from srdp_bench.evaluation import session as S
-    from srdp_bench.policies import PolicyLoadError, UnknownPolicyError, available_policies, make_policy
 
-    _import_plugins(cfg.plugin)
     proto_name = cfg.protocol or ("ablation" if cfg.ablation else "paper")
     try:
         proto = P.load_protocol(proto_name, cfg.protocol_file)
@@ -285,6 +130,11 @@ def run_main(cfg: EvalConfig) -> int:
         shard = P.parse_shard(cfg.shard) if cfg.shard else None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    return proto, seeds, shard
+
+
+def _check_options(cfg: EvalConfig, shard) -> None:
+    """Refuse flags that exclude each other or need what is not installed."""
     if cfg.workers < 1:
         raise UsageError("--workers must be >= 1")
     if shard and cfg.workers > 1:
@@ -294,17 +144,7 @@ def run_main(cfg: EvalConfig) -> int:
     if cfg.ray_address and cfg.executor != "ray":
         raise UsageError("--ray-address names the cluster of --executor ray; give --executor ray too")
     if cfg.executor == "ray":
-        if shard:
-            raise UsageError("--shard and --executor ray exclude each other (the Ray actors share out the episodes)")
-        if cfg.video:
-            raise UsageError("--video records in this process; run it without --executor ray")
-        from srdp_bench import MissingExtraError
-        from srdp_bench.evaluation.ray_executor import import_ray
-
-        try:
-            import_ray()
-        except MissingExtraError as exc:
-            raise UsageError(str(exc)) from None
+        _check_ray(cfg, shard)
     if cfg.retry_errors < 0:
         raise UsageError(f"--retry-errors must be >= 0, got {cfg.retry_errors}")
     if cfg.overwrite and cfg.resume:
@@ -320,7 +160,23 @@ def run_main(cfg: EvalConfig) -> int:
         if why:
             raise UsageError(why)
 
-    from srdp_bench.evaluation.runner import make_task_env, task_env_ids
+
+def _check_ray(cfg: EvalConfig, shard) -> None:
+    if shard:
+        raise UsageError("--shard and --executor ray exclude each other (the Ray actors share out the episodes)")
+    if cfg.video:
+        raise UsageError("--video records in this process; run it without --executor ray")
+    from srdp_bench import MissingExtraError
+    from srdp_bench.evaluation.ray_executor import import_ray
+
+    try:
+        import_ray()
+    except MissingExtraError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _tasks(cfg: EvalConfig, proto, seeds) -> list[str]:
+    from srdp_bench.evaluation.runner import task_env_ids
 
     ids = task_env_ids()
     if cfg.task == "all":
@@ -333,159 +189,188 @@ def run_main(cfg: EvalConfig) -> int:
         if seeds is None and t not in proto.tasks:
             raise UsageError(f"protocol {proto.name!r} has no task {t!r}; it defines: {', '.join(proto.tasks)} "
                              f"(or give --seeds)")
-    comparing = bool(cfg.compare) or cfg.ablation
+    return tasks
+
+
+def _policies(cfg: EvalConfig, proto, shard) -> list[str]:
     if cfg.compare:
         policies = [p.strip() for p in cfg.compare.split(",") if p.strip()]
         if not policies or len(set(policies)) != len(policies):
             raise UsageError(f"--compare {cfg.compare!r}: give distinct comma-separated policy names")
     elif cfg.ablation:
-        policies = list(ABLATION_POLICIES)
+        policies = list(proto.policies)
+        if not policies:
+            raise UsageError(f"protocol {proto.name!r} ({proto.path}) names no policies for its study: give --compare")
     else:
         policies = [cfg.policy]
-    if comparing and cfg.checkpoint:
+    if (cfg.compare or cfg.ablation) and cfg.checkpoint:
         raise UsageError("--checkpoint applies to one policy: run each policy with its checkpoint into "
                          "--out/<policy> first, then --compare reads those results")
-    if comparing and shard:
+    if (cfg.compare or cfg.ablation) and shard:
         raise UsageError("--shard runs one policy; use --workers with --compare")
+    return policies
+
+
+@dataclass
+class _Plan:
+    """What one invocation runs: the runs (``specs``, policy -> one per task) and how."""
+
+    proto: object
+    tasks: list[str]
+    policies: list[str]
+    specs: dict
+    comparing: bool
+    resume: bool
+    retry: int
+    shard: tuple[int, int] | None
+    root: Path
+    to_run: int = 0
+
+    def base_of(self, policy: str) -> Path:
+        return self.root / policy if self.comparing else self.root
+
+
+def _plan(cfg: EvalConfig, proto, seeds, shard, tasks: list[str], policies: list[str]) -> _Plan:
+    from srdp_bench.evaluation import session as S
+
     ckpts = _checkpoints(cfg.checkpoint, tasks)
     for path in {c for c in ckpts.values() if c}:
         if Path(path).is_dir():
             raise UsageError(f"--checkpoint {path}: is a directory, not a checkpoint file")
         if not Path(path).exists():
             raise UsageError(f"--checkpoint {path}: no such file")
+    comparing = bool(cfg.compare) or cfg.ablation
     resume = (cfg.resume or comparing) and not cfg.overwrite
-    retry = cfg.retry_errors if resume else 0
-    root = Path(cfg.out)
-
-    def base_of(p: str) -> Path:
-        return root / p if comparing else root
-
-    specs: dict[str, list[S.RunSpec]] = {}
+    plan = _Plan(proto, tasks, policies, {}, comparing, resume, cfg.retry_errors if resume else 0, shard, Path(cfg.out))
     for p in policies:
-        specs[p] = []
+        plan.specs[p] = []
         for t in tasks:
-            eps = proto.episodes(t, quick=cfg.quick, seeds=seeds)
-            d = base_of(p) / t if len(tasks) > 1 else base_of(p)
-            specs[p].append(S.RunSpec(policy=p, task=t, checkpoint=ckpts[t], protocol=proto, episodes=eps,
-                                      run_dir=d, prompting=cfg.prompting,
-                                      seeds_source="override" if seeds else "protocol"))
-    known, to_run = None, 0
-    for p in policies:
-        for sp in specs[p]:
+            d = plan.base_of(p) / t if len(tasks) > 1 else plan.base_of(p)
+            plan.specs[p].append(S.RunSpec(policy=p, task=t, checkpoint=ckpts[t], protocol=proto,
+                                           episodes=proto.episodes(t, quick=cfg.quick, seeds=seeds), run_dir=d,
+                                           prompting=cfg.prompting, seeds_source="override" if seeds else "protocol"))
+    _check_run_dirs(cfg, plan)
+    return plan
+
+
+def _check_run_dirs(cfg: EvalConfig, plan: _Plan) -> None:
+    """Check every run directory against the plan (fresh, or resumable) and count the episodes to run;
+    a policy with episodes to run must be registered."""
+    from srdp_bench.evaluation import rows as R
+    from srdp_bench.evaluation import session as S
+    from srdp_bench.policies import UnknownPolicyError, available_policies
+
+    known = None
+    for p in plan.policies:
+        for sp in plan.specs[p]:
             try:
                 S.writable_dir(sp.run_dir)
-                if resume:
+                if plan.resume:
                     S.check_manifest(sp.run_dir, sp.manifest())
                 else:
-                    S.check_fresh(sp, overwrite=cfg.overwrite, shard=shard)
-                missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
-            except R.RowsFileError as exc:
+                    S.check_fresh(sp, overwrite=cfg.overwrite, shard=plan.shard)
+                missing = S.todo(sp, resume=plan.resume, shard=plan.shard, retry_errors=plan.retry)
+            except (R.RowsFileError, S.ResumeMismatch) as exc:
                 raise UsageError(str(exc)) from None
-            except S.ResumeMismatch as exc:
-                raise UsageError(str(exc)) from None
-            to_run += len(missing)
+            plan.to_run += len(missing)
             if missing:
                 known = known if known is not None else available_policies()
                 if p not in known:
                     raise UsageError(str(UnknownPolicyError(f"unknown policy {p!r}; valid: {', '.join(known)}")))
 
-    if cfg.overwrite and not shard and all(Path(sp.run_dir) != root for p in policies for sp in specs[p]):
-        from srdp_bench.evaluation.wall_clock import set_aside
 
-        set_aside(root)     # a run directory of its own (one policy, one task) is moved aside whole
-    started, t0 = time.time(), time.perf_counter()
+def _execute(cfg: EvalConfig, plan: _Plan) -> int:
+    """Run every missing episode (Ray actors, shard workers or this process); 2 when a worker refused."""
+    from srdp_bench.evaluation import session as S
+
     if cfg.executor == "ray":
-        _run_on_ray(cfg, specs, resume=resume, retry=retry)
-    for p in policies if cfg.executor == "local" else ():      # this process, or --workers shard processes
-        todo_total = sum(len(S.todo(sp, resume=resume, retry_errors=retry)) for sp in specs[p])
-        if cfg.workers > 1 and todo_total:
-            _check_builds(p, specs[p])     # fail here, not in every worker, on a bad checkpoint or workflow
-            for sp in specs[p]:
-                S.prepare(sp, resume=resume, overwrite=cfg.overwrite)
-            n = min(cfg.workers, todo_total)
-            rc = S.run_workers(_child_args(cfg, p, base_of(p), proto.name, retry), n, [sp.run_dir for sp in specs[p]],
-                               todo_total, progress=cfg.progress, log_dir=base_of(p) / ".logs")
-            if rc == 2:
-                return 2
-            if rc:
-                raise UsageError(f"a worker failed (logs in {base_of(p) / '.logs'}); rerun with --resume")
-            for sp in specs[p]:
-                R.merge_dir(sp.run_dir)
-                vids = sorted((sp.run_dir / "videos").glob("*.mp4")) if cfg.video else []
-                if vids:
-                    _say(f"{len(vids)} video(s) in {sp.run_dir / 'videos'}")
-            continue
-        built = []      # every env and policy first, so that a bad checkpoint fails before any episode runs
-        try:
-            for sp in specs[p]:
-                missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
-                if not missing:
-                    if resume and not shard:
-                        S.prepare(sp, resume=True)
-                    continue
-                if cfg.video and _to_record(sp, missing, cfg.video):
-                    from srdp_bench.evaluation.video import make_recording_env
-
-                    env = make_recording_env(sp.task, max_episode_steps=sp.max_episode_steps)
-                else:
-                    env = make_task_env(sp.task, max_episode_steps=sp.max_episode_steps)
-                built.append((sp, env, None))
-                built[-1] = (sp, env, _build_policy(p, env, sp, make_policy, UnknownPolicyError, PolicyLoadError))
-            for sp, env, policy in built:
-                target = S.prepare(sp, resume=resume, shard=shard, overwrite=cfg.overwrite)
-                missing = S.todo(sp, resume=resume, shard=shard, retry_errors=retry)
-                record = _to_record(sp, missing, cfg.video) if cfg.video else []
-                if not record:
-                    S.run_spec(sp, policy, env, missing, target, progress=cfg.progress, retry_errors=retry)
-                    continue
-                _run_recorded(sp, policy, env, missing, target, record, progress=cfg.progress, retry=retry)
-        finally:
-            for _, env, _ in built:
-                env.close()
-    if to_run and not shard:
-        from srdp_bench.evaluation.wall_clock import record_invocation
-
-        took = record_invocation(root, started=started, elapsed_s=time.perf_counter() - t0, episodes=to_run,
-                                 workers=cfg.workers, executor=cfg.executor, policies=policies, tasks=tasks)
-        _say(f"ran {to_run} episode(s) in {took['elapsed_s'] / 60:.1f} min of wall-clock on {cfg.workers} "
-             f"worker(s) (logged in {root / 'wall_clock.json'})")
-    if shard:
-        for p in policies:
-            for sp in specs[p]:
-                f = R.shard_file(sp.run_dir, *shard)
-                _say(f"shard {shard[0]}/{shard[1]}: {len(R.read_rows(f))} row(s) in {f}")
-        _say(f"when every shard is done: python -m srdp_bench.eval merge --out {root}")
+        L.run_on_ray(cfg, plan.specs, resume=plan.resume, retry=plan.retry)
         return 0
+    for p in plan.policies:
+        specs = plan.specs[p]
+        todo_total = sum(len(S.todo(sp, resume=plan.resume, retry_errors=plan.retry)) for sp in specs)
+        if cfg.workers > 1 and todo_total:
+            if L.run_with_workers(cfg, p, specs, plan.base_of(p), plan.proto.name, resume=plan.resume,
+                                  retry=plan.retry, todo_total=todo_total) == 2:
+                return 2
+            continue
+        L.run_here(cfg, p, specs, resume=plan.resume, shard=plan.shard, retry=plan.retry)
+    return 0
 
-    summaries: dict[str, dict[str, dict]] = {t: {} for t in tasks}
-    all_rows: dict[str, dict[str, list]] = {t: {} for t in tasks}
-    for p in policies:
+
+def _report(cfg: EvalConfig, plan: _Plan) -> None:
+    """Summaries and tables of every run (and the comparison's, when comparing)."""
+    from srdp_bench.evaluation import rows as R
+    from srdp_bench.evaluation import session as S
+
+    summaries: dict[str, dict[str, dict]] = {t: {} for t in plan.tasks}
+    all_rows: dict[str, dict[str, list]] = {t: {} for t in plan.tasks}
+    for p in plan.policies:
         texts = []
-        for sp in specs[p]:
+        for sp in plan.specs[p]:
             res = S.finalize(sp.run_dir, plots=cfg.plots)
             if res is None:
                 continue
             summaries[sp.task][p] = res[0]
             all_rows[sp.task][p] = R.all_rows(sp.run_dir)
             texts.append(res[1])
-            if not comparing:
-                _say("\n" + res[1])
-                _say(f"wrote {sp.run_dir / 'summary.json'}, {sp.run_dir / 'tables.md'}")
-        if len(tasks) > 1 and texts:
-            R.write_text_atomic(base_of(p) / "tables.md", "\n".join(texts))
-    if comparing:
-        from srdp_bench.evaluation.plots import write_compare_plots
-        from srdp_bench.evaluation.tables import compare_tables
+            if not plan.comparing:
+                say("\n" + res[1])
+                say(f"wrote {sp.run_dir / 'summary.json'}, {sp.run_dir / 'tables.md'}")
+        if len(plan.tasks) > 1 and texts:
+            R.write_text_atomic(plan.base_of(p) / "tables.md", "\n".join(texts))
+    if plan.comparing:
+        _report_comparison(cfg, plan, summaries, all_rows)
 
-        text = compare_tables(summaries, policies, ablation=cfg.ablation)
-        R.write_text_atomic(root / "tables.md", text)
-        R.write_text_atomic(root / "compare.json", json.dumps(
-            {"protocol": proto.name, "protocol_version": proto.version, "policies": policies,
-             "tasks": summaries}, indent=2) + "\n")
-        if cfg.plots:
-            write_compare_plots(summaries, all_rows, policies, root, ablation=cfg.ablation)
-        _say("\n" + text)
-        _say(f"wrote {root / 'tables.md'}, {root / 'compare.json'}")
+
+def _report_comparison(cfg: EvalConfig, plan: _Plan, summaries: dict, all_rows: dict) -> None:
+    from srdp_bench.evaluation import rows as R
+    from srdp_bench.evaluation.plots import write_compare_plots
+    from srdp_bench.evaluation.tables import compare_tables
+
+    root = plan.root
+    text = compare_tables(summaries, plan.policies, ablation=cfg.ablation)
+    R.write_text_atomic(root / "tables.md", text)
+    R.write_text_atomic(root / "compare.json", json.dumps(
+        {"protocol": plan.proto.name, "protocol_version": plan.proto.version, "policies": plan.policies,
+         "tasks": summaries}, indent=2) + "\n")
+    if cfg.plots:
+        write_compare_plots(summaries, all_rows, plan.policies, root, ablation=cfg.ablation)
+    say("\n" + text)
+    say(f"wrote {root / 'tables.md'}, {root / 'compare.json'}")
+
+
+def run_main(cfg: EvalConfig) -> int:
+    from srdp_bench.evaluation import rows as R
+
+    L.import_plugins(cfg.plugin)
+    proto, seeds, shard = _protocol(cfg)
+    _check_options(cfg, shard)
+    tasks = _tasks(cfg, proto, seeds)
+    plan = _plan(cfg, proto, seeds, shard, tasks, _policies(cfg, proto, shard))
+    root = plan.root
+    if cfg.overwrite and not shard and all(Path(sp.run_dir) != root for sps in plan.specs.values() for sp in sps):
+        from srdp_bench.evaluation.wall_clock import set_aside
+
+        set_aside(root)     # a run directory of its own (one policy, one task) is moved aside whole
+    started, t0 = time.time(), time.perf_counter()
+    if _execute(cfg, plan) == 2:
+        return 2
+    if plan.to_run and not shard:
+        from srdp_bench.evaluation.wall_clock import record_invocation
+
+        took = record_invocation(root, started=started, elapsed_s=time.perf_counter() - t0, episodes=plan.to_run,
+                                 workers=cfg.workers, executor=cfg.executor, policies=plan.policies, tasks=tasks)
+        say(f"ran {plan.to_run} episode(s) in {took['elapsed_s'] / 60:.1f} min of wall-clock on {cfg.workers} "
+            f"worker(s) (logged in {root / 'wall_clock.json'})")
+    if shard:
+        for sps in plan.specs.values():
+            for sp in sps:
+                f = R.shard_file(sp.run_dir, *shard)
+                say(f"shard {shard[0]}/{shard[1]}: {len(R.read_rows(f))} row(s) in {f}")
+        say(f"when every shard is done: python -m srdp_bench.eval merge --out {root}")
+        return 0
+    _report(cfg, plan)
     return 0
 
 
@@ -505,10 +390,10 @@ def merge_main(cfg: MergeConfig) -> int:
             res = S.finalize(d, plots=cfg.plots)
         except R.RowsFileError as exc:
             raise UsageError(str(exc)) from None
-        _say(f"{d}: {len(rows)} row(s)")
+        say(f"{d}: {len(rows)} row(s)")
         if res:
             texts.append(res[1])
-            _say("\n" + res[1])
+            say("\n" + res[1])
     if len(dirs) > 1 and texts:
         R.write_text_atomic(root / "tables.md", "\n".join(texts))
     return 0

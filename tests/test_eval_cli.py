@@ -105,6 +105,8 @@ def test_unknown_names_exit_2_and_list_the_valid_ones(proto, tmp_path, capsys, m
     assert "unknown policy 'nope'" in capsys.readouterr().err
     assert ev(proto, "--policy", "test-hold", "--shard", "2/2", "--out", out) == 2
     assert "--shard" in capsys.readouterr().err
+    assert ev(proto, "--ablation", "--out", out) == 2      # the test file's ablation protocol names no policies
+    assert "protocol 'ablation'" in (err := capsys.readouterr().err) and "names no policies" in err and "--compare" in err
     assert not (tmp_path / "x" / "episodes.jsonl").exists()
 
 

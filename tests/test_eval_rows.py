@@ -88,6 +88,8 @@ def test_shipped_protocols():
         assert set(tp.workflow) <= set(stages[task]), (task, tp.workflow, stages[task])
         assert list(tp.workflow) == [s for s in stages[task] if s in tp.workflow]
     assert paper.tasks["coating"].workflow is None
+    # the ablation study's policies are protocol data (srdp-eval --ablation), not named in the CLI
+    assert abl.policies == ("srdp", "srdp-no-stage", "srdp-no-rough", "srdp-no-feas") and paper.policies == ()
     with pytest.raises(P.ProtocolError, match="unknown protocol 'nope'; valid: .*ablation.*paper"):
         P.load_protocol("nope")
 
@@ -155,6 +157,10 @@ def test_malformed_protocol_file_is_named(tmp_path):
     f.write_text('version = "x"\n[protocol.a]\ngroups = 2\ntrials = 2\n[protocol.a.task.coating]\n'
                  'seeds = [[1, 2]]\n')
     with pytest.raises(P.ProtocolError, match=r"p\.toml.*2 lists of 2"):
+        P.load_protocol("a", f)
+    f.write_text('version = "x"\n[protocol.a]\ngroups = 1\ntrials = 1\npolicies = "srdp"\n'
+                 '[protocol.a.task.coating]\nseeds = [[1]]\n')
+    with pytest.raises(P.ProtocolError, match=r"p\.toml: protocol 'a': policies must be a list of policy names"):
         P.load_protocol("a", f)
     f.write_text("not toml [")
     with pytest.raises(P.ProtocolError, match=r"p\.toml: not valid TOML"):

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from srdp_bench.eval import EvalConfig, _child_args, main
+from srdp_bench.eval import EvalConfig, main
+from srdp_bench.evaluation.launch import child_args
 from srdp_bench.evaluation import video as V
 from srdp_bench.evaluation.protocol import Episode
 
@@ -102,9 +103,9 @@ def test_negative_video_is_a_usage_error(tmp_path, capsys):
 
 
 def test_workers_pass_video_on_to_their_shards():
-    args = _child_args(EvalConfig(video=2, task="coating"), "expert", Path("runs/x"), "paper", 1)
+    args = child_args(EvalConfig(video=2, task="coating"), "expert", Path("runs/x"), "paper", 1)
     assert args[args.index("--video") + 1] == "2"
-    assert "--video" not in _child_args(EvalConfig(task="coating"), "expert", Path("runs/x"), "paper", 1)
+    assert "--video" not in child_args(EvalConfig(task="coating"), "expert", Path("runs/x"), "paper", 1)
 
 
 def test_the_first_n_planned_episodes_are_recorded_across_shards_and_resumes():

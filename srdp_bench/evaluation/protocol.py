@@ -66,6 +66,7 @@ class Protocol:
     trials: int
     tasks: dict[str, TaskProtocol] = field(default_factory=dict)
     path: Path = DEFAULT_PROTOCOL_FILE
+    policies: tuple[str, ...] = ()     # the policies its study compares when a command names none
 
     def task(self, task: str) -> TaskProtocol:
         if task not in self.tasks:
@@ -116,6 +117,9 @@ def load_protocol(name: str, path: Path | str | None = None) -> Protocol:
     try:
         version = str(p.get("version", raw["version"]))     # a protocol's own version, else the file's
         groups, trials = int(p["groups"]), int(p["trials"])
+        policies = p.get("policies", [])
+        if not isinstance(policies, list) or not all(isinstance(x, str) and x for x in policies):
+            raise ProtocolError(f"{path}: protocol {name!r}: policies must be a list of policy names, got {policies!r}")
         tasks = {}
         for task, t in p.get("task", {}).items():
             seeds = tuple(tuple(int(s) for s in grp) for grp in t["seeds"])
@@ -134,7 +138,7 @@ def load_protocol(name: str, path: Path | str | None = None) -> Protocol:
             raise
         raise ProtocolError(f"{path}: protocol {name!r} is malformed ({exc!r})") from exc
     return Protocol(name=name, version=version, description=str(p.get("description", "")), groups=groups,
-                    trials=trials, tasks=tasks, path=path)
+                    trials=trials, tasks=tasks, path=path, policies=tuple(policies))
 
 
 def workflow_worst_case_steps(task: str, workflow: tuple[str, ...] | None) -> int | None:
@@ -146,13 +150,12 @@ def workflow_worst_case_steps(task: str, workflow: tuple[str, ...] | None) -> in
     if not (DATA_DIR / f"{task}.toml").is_file():
         return None
     cfg = load_task_config(task)
-    by_name = {s.name: s for s in cfg.stages}
-    names = list(workflow) if workflow is not None else list(by_name)
-    unknown = [n for n in names if n not in by_name]
+    names = list(workflow) if workflow is not None else list(cfg.stage_names)
+    unknown = [n for n in names if n not in cfg.stage_names]
     if unknown:
         raise ProtocolError(f"task {task!r} has no stage {', '.join(map(repr, unknown))}; "
-                            f"valid: {', '.join(by_name)}")
-    return worst_case_steps([by_name[n] for n in names], cfg.control_freq)
+                            f"valid: {', '.join(cfg.stage_names)}")
+    return worst_case_steps([cfg.stage(n) for n in names], cfg.control_freq)
 
 
 def _check_task(path: Path, name: str, task: str, tp: TaskProtocol) -> None:
