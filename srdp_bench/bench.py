@@ -31,24 +31,19 @@ Measures, in one process:
 It prints a table and, with ``--json PATH``, writes every raw timing plus hardware, platform and
 library versions. Budgets are reported, not enforced: the exit status is 0 whenever it ran.
 
-The measuring functions take env ids, so they can be called on any registered env, e.g.
-``measure_step_times(["TwoRobotStackCube-v1", "TwoRobotStackCube-v1"], steps=50, repeats=2)``.
+The env and expert timings are :mod:`srdp_bench.step_timing`, the policy timings
+:mod:`srdp_bench.policy_bench`, the projected comparison :mod:`srdp_bench.comparison_time`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import gc
-import importlib
 import json as _json
 import os
-import platform
 import statistics
 import sys
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version as _pkg_version
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -61,21 +56,12 @@ import tyro  # noqa: E402
 
 from srdp_bench.comparison_time import project_comparison, render_measured, render_projection  # noqa: E402
 from srdp_bench.diffusion.frozen import SAMPLING_BACKENDS  # noqa: E402
+from srdp_bench.step_timing import (BASELINE_ENV_ID, ENV_KWARGS, measure_step_times, run_expert_episodes,  # noqa: E402
+                                    system_info)
+from srdp_bench.tasks import TASK_ENV_IDS, make_expert  # noqa: E402  (registers the envs)
 
-#: task name (``--task``) -> gymnasium env id. The one place that names the tasks.
-TASK_ENV_IDS: dict[str, str] = {
-    "coating": "CoatingPolishing-v1",
-    "inner": "InnerCavityFinishing-v1",
-}
-#: task name -> scripted expert, as "module:Class"; imported only when the expert is timed.
-TASK_EXPERTS: dict[str, str] = {
-    "coating": "srdp_bench.tasks.coating_expert:CoatingExpert",
-    "inner": "srdp_bench.tasks.inner_expert:InnerExpert",
-}
-BASELINE_ENV_ID = "TwoRobotStackCube-v1"
 STEP_BUDGET_RATIO = 1.2  # ours / baseline, median control-step time
 EXPERT_BUDGET_S = 10.0  # wall time of one scripted-expert episode
-ENV_KWARGS: dict[str, Any] = dict(obs_mode="state", sim_backend="physx_cpu", render_backend="none")
 
 
 @dataclass
@@ -189,171 +175,6 @@ def task_env_id(task: str) -> str:
         raise ValueError(f"unknown task {task!r}; valid tasks: {valid}") from None
 
 
-def make_env(env_id: str):
-    """``gym.make(env_id)`` with the benchmark's settings (state obs, PhysX CPU, no renderer)."""
-    import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers ManiSkill's envs)
-
-    return gym.make(env_id, **ENV_KWARGS)
-
-
-def _done(terminated: Any, truncated: Any) -> bool:
-    """True when the (possibly batched, tensor-valued) episode flags say the episode ended."""
-    flag = terminated | truncated
-    return bool(flag.any()) if hasattr(flag, "any") else bool(flag)
-
-
-def time_steps(env, *, steps: int, warmup: int, seed: int) -> dict[str, Any]:
-    """One repeat: reset(seed), ``warmup`` untimed steps, then ``steps`` timed ``env.step`` calls.
-
-    Actions are drawn beforehand from ``env.action_space`` seeded with ``seed``, so sampling is not
-    timed. An episode that ends is reset (untimed) and stepping goes on.
-    """
-    env.action_space.seed(seed)
-    actions = [env.action_space.sample() for _ in range(warmup + steps)]
-    env.reset(seed=seed)
-    step_s: list[float] = []
-    resets = 0
-    gc.collect()
-    for i, action in enumerate(actions):
-        t0 = time.perf_counter()
-        _, _, terminated, truncated, _ = env.step(action)
-        dt = time.perf_counter() - t0
-        if i >= warmup:
-            step_s.append(dt)
-        if _done(terminated, truncated):
-            env.reset()
-            resets += 1
-    return {"seed": seed, "mean_s": statistics.fmean(step_s), "resets": resets, "step_s": step_s}
-
-
-def measure_step_times(
-    env_ids: Sequence[str],
-    *,
-    steps: int = 200,
-    repeats: int = 5,
-    warmup: int = 20,
-    seed: int = 0,
-    log: Callable[[str], None] | None = None,
-) -> list[dict[str, Any]]:
-    """Control-step timing of each env id, repeats interleaved (A, B, A, B, ...).
-
-    Returns one dict per entry of ``env_ids`` (the same id may appear twice), in order, with
-    ``median_s`` (median over repeats of the per-step mean), ``make_s`` and the raw ``repeats``.
-    """
-    if steps < 1 or repeats < 1 or warmup < 0:
-        raise ValueError("need steps >= 1, repeats >= 1, warmup >= 0")
-    envs, results = [], []
-    try:
-        for env_id in env_ids:
-            t0 = time.perf_counter()
-            envs.append(make_env(env_id))
-            results.append({"env_id": env_id, "make_s": time.perf_counter() - t0, "repeats": []})
-        for r in range(repeats):
-            for env, res in zip(envs, results):
-                rep = time_steps(env, steps=steps, warmup=warmup, seed=seed + r)
-                res["repeats"].append(rep)
-                if log:
-                    log(f"  repeat {r + 1}/{repeats} {res['env_id']}: {rep['mean_s'] * 1e3:.3f} ms/step")
-    finally:
-        for env in envs:
-            env.close()
-    for res in results:
-        means = [rep["mean_s"] for rep in res["repeats"]]
-        res.update(median_s=statistics.median(means), min_s=min(means), max_s=max(means))
-    return results
-
-
-def load_expert(spec: str) -> type:
-    """Import a "module:Class" expert spec."""
-    module, _, name = spec.partition(":")
-    return getattr(importlib.import_module(module), name)
-
-
-def run_expert_episodes(
-    env_id: str, expert_cls: type, *, episodes: int = 1, seed: int = 0
-) -> dict[str, Any]:
-    """Wall time of full scripted-expert episodes on one env (made once, untimed in the episodes).
-
-    Each episode times ``reset(seed)``, ``expert_cls(env.unwrapped, seed=seed)`` and the loop
-    ``expert.act(obs, info)`` / ``env.step`` until ``terminated | truncated``.
-    """
-    t0 = time.perf_counter()
-    env = make_env(env_id)
-    out: dict[str, Any] = {"env_id": env_id, "make_s": time.perf_counter() - t0, "episodes": []}
-    try:
-        for e in range(episodes):
-            s = seed + e
-            gc.collect()
-            t0 = time.perf_counter()
-            obs, info = env.reset(seed=s)
-            expert = expert_cls(env.unwrapped, seed=s)
-            n = 0
-            while True:
-                action = expert.act(obs, info)
-                obs, _, terminated, truncated, info = env.step(action)
-                n += 1
-                if _done(terminated, truncated):
-                    break
-            wall = time.perf_counter() - t0
-            success = info.get("success") if isinstance(info, dict) else None
-            if success is not None:
-                success = bool(success.all()) if hasattr(success, "all") else bool(success)
-            out["episodes"].append(
-                {
-                    "seed": s,
-                    "wall_s": wall,
-                    "steps": n,
-                    "terminated": bool(terminated.any()) if hasattr(terminated, "any") else bool(terminated),
-                    "truncated": bool(truncated.any()) if hasattr(truncated, "any") else bool(truncated),
-                    "success": success,
-                }
-            )
-    finally:
-        env.close()
-    walls = [ep["wall_s"] for ep in out["episodes"]]
-    out.update(median_s=statistics.median(walls), max_s=max(walls))
-    return out
-
-
-def system_info() -> dict[str, Any]:
-    """Hardware, platform and library versions, for the JSON record."""
-
-    def ver(pkg: str) -> str | None:
-        try:
-            return _pkg_version(pkg)
-        except PackageNotFoundError:
-            return None
-
-    def proc_field(path: str, key: str) -> str | None:
-        try:
-            for line in Path(path).read_text().splitlines():
-                if line.startswith(key):
-                    return line.split(":", 1)[1].strip()
-        except OSError:
-            pass
-        return None
-
-    info: dict[str, Any] = {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "cpu_model": proc_field("/proc/cpuinfo", "model name") or platform.processor() or None,
-        "cpu_count": os.cpu_count(),
-        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "mem_total": proc_field("/proc/meminfo", "MemTotal"),
-        "python": sys.version.split()[0],
-        "versions": {p: ver(p) for p in ("srdp-bench", "torch", "mani-skill", "sapien", "gymnasium", "numpy", "scipy",
-                                         "osqp", "daqp", "qpsolvers")},
-    }
-    try:
-        import torch
-
-        info["torch_num_threads"] = torch.get_num_threads()
-    except ImportError:
-        pass
-    return info
-
-
 def _verdict(ok: bool) -> str:
     return "OK" if ok else "OVER BUDGET"
 
@@ -361,8 +182,6 @@ def _verdict(ok: bool) -> str:
 def run(cfg: BenchConfig) -> dict[str, Any]:
     """Run the benchmark described by ``cfg``; print the results and return the JSON record."""
     env_id = task_env_id(cfg.task)
-    import srdp_bench.tasks  # noqa: F401  (registers the srdp-bench envs)
-
     record: dict[str, Any] = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()},
         "env_id": env_id,
@@ -371,95 +190,20 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
         "system": system_info(),
     }
     if not cfg.skip_step:
-        print(f"control-step timing: {env_id} vs {BASELINE_ENV_ID}, {cfg.repeats} interleaved repeats "
-              f"x {cfg.steps} steps after {cfg.warmup} warm-up")
-        ours, base = measure_step_times(
-            [env_id, BASELINE_ENV_ID], steps=cfg.steps, repeats=cfg.repeats, warmup=cfg.warmup,
-            seed=cfg.seed, log=print,
-        )
-        ratio = ours["median_s"] / base["median_s"]
-        # Back-to-back repeats share the machine's state, so their ratio is steadier than the ratio
-        # of medians on a noisy (virtual) machine; recorded alongside, the verdict uses ``ratio``.
-        paired = [a["mean_s"] / b["mean_s"] for a, b in zip(ours["repeats"], base["repeats"])]
-        record["step"] = {
-            "ours": ours, "baseline": base, "ratio": ratio, "paired_ratios": paired,
-            "paired_ratio_median": statistics.median(paired), "budget_ratio": STEP_BUDGET_RATIO,
-            "within_budget": ratio <= STEP_BUDGET_RATIO,
-        }
+        record["step"] = _time_step(cfg, env_id)
     if not cfg.skip_expert:
-        expert_spec = TASK_EXPERTS.get(cfg.task)
-        if expert_spec is None:
-            print(f"no scripted expert for task {cfg.task!r}: skipping the expert episode")
-        else:
-            print(f"scripted-expert episodes: {cfg.episodes} on {env_id}")
-            ex = run_expert_episodes(env_id, load_expert(expert_spec), episodes=cfg.episodes, seed=cfg.seed)
-            ex.update(expert=expert_spec, budget_s=EXPERT_BUDGET_S, within_budget=ex["max_s"] <= EXPERT_BUDGET_S)
-            record["expert"] = ex
-
+        print(f"scripted-expert episodes: {cfg.episodes} on {env_id}")
+        ex = run_expert_episodes(env_id, make_expert, episodes=cfg.episodes, seed=cfg.seed)
+        ex.update(budget_s=EXPERT_BUDGET_S, within_budget=ex["max_s"] <= EXPERT_BUDGET_S)
+        record["expert"] = ex
     if cfg.policy:
-        from srdp_bench.policy_bench import latency_key, measure_chunk_latencies, measure_train_throughput
-
-        names = list(dict.fromkeys(cfg.policy))
-        print(f"policies {', '.join(names)}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} "
-              f"warm-up, interleaved chunk by chunk)")
-        checkpoints = policy_checkpoints(cfg)
-        backends = list(dict.fromkeys(cfg.sampling))
-        lats = measure_chunk_latencies(names, cfg.task, checkpoints, chunks=cfg.chunks, warmup=cfg.chunk_warmup,
-                                       seed=cfg.seed, env_kwargs=ENV_KWARGS, stage=latency_stage(cfg),
-                                       backends=backends)
-        record["policies"] = {}
-        for name in names:
-            print(f"policy {name}: training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
-            thr = measure_train_throughput(name, cfg.task, checkpoints.get(name), steps=cfg.train_steps,
-                                           warmup=cfg.train_warmup, threads=cfg.train_threads)
-            for key in (latency_key(name, backend, backends) for backend in backends):
-                record["policies"][key] = {"chunk_latency": lats[key], "train_throughput": thr}
-
-    # ---- table ----
+        record["policies"] = _time_policies(cfg)
     if "step" in record:
-        ours, base, ratio = record["step"]["ours"], record["step"]["baseline"], record["step"]["ratio"]
-        print()
-        print(f"{'env':<26}{'median ms/step':>15}{'min':>9}{'max':>9}{'make s':>9}")
-        for res in (ours, base):
-            print(f"{res['env_id']:<26}{res['median_s'] * 1e3:>15.3f}{res['min_s'] * 1e3:>9.3f}"
-                  f"{res['max_s'] * 1e3:>9.3f}{res['make_s']:>9.2f}")
-        print(f"ratio ours/baseline: {ratio:.2f}x (budget {STEP_BUDGET_RATIO:.2f}x) "
-              f"{_verdict(record['step']['within_budget'])}")
-        print(f"median of per-repeat ratios: {record['step']['paired_ratio_median']:.2f}x")
+        _print_step(record["step"])
     if "expert" in record:
-        ex = record["expert"]
-        print()
-        print(f"{'expert episode':<26}{'wall s':>9}{'steps':>8}{'success':>9}")
-        for ep in ex["episodes"]:
-            print(f"{'seed ' + str(ep['seed']):<26}{ep['wall_s']:>9.2f}{ep['steps']:>8}{str(ep['success']):>9}")
-        print(f"slowest episode: {ex['max_s']:.2f} s (budget {EXPERT_BUDGET_S:.0f} s) "
-              f"{_verdict(ex['within_budget'])}")
+        _print_expert(record["expert"])
     if "policies" in record:
-        print()
-        print(f"{'policy':<20}{'chunk p50 ms':>13}{'p95 ms':>9}{'ms/step':>9}{'threads':>9}"
-              f"{'train samples/s':>17}{'threads':>9}")
-        for name, r in record["policies"].items():
-            lat, thr = r["chunk_latency"], r["train_throughput"]
-            print(f"{name:<20}{lat['p50_ms']:>13.2f}{lat['p95_ms']:>9.2f}{lat['per_step_ms']:>9.2f}{lat['threads']:>9}"
-                  f"{thr['samples_per_s']:>17.1f}{thr['threads']:>9}")
-        print(f"(latency episodes start in: {latency_stage(cfg) or 'the workflow start'}; ms/step = mean over every act call)")
-        for name, r in record["policies"].items():
-            for part, st in r["chunk_latency"].get("parts", {}).items():
-                line = (f"{name} {part} per chunk: p50 {st['p50_ms']:.3f} ms, p95 {st['p95_ms']:.3f} ms, "
-                        f"max {st['max_ms']:.3f} ms")
-                if part == "projection":
-                    line += f" (budget {PROJECTION_BUDGET_MS:.0f} ms at p95) {_verdict(st['p95_ms'] <= PROJECTION_BUDGET_MS)}"
-                print(line)
-        for name, r in record["policies"].items():
-            lat = r["chunk_latency"]
-            if lat["policy"] == "dp" and lat["sampling"] == "frozen" and lat["threads"] == 1:
-                print(f"chunk latency {name} p50: {lat['p50_ms']:.1f} ms (budget {CHUNK_BUDGET_MS:.0f} ms) "
-                      f"{_verdict(lat['p50_ms'] <= CHUNK_BUDGET_MS)}")
-        ratios = latency_ratios(record["policies"])
-        for name, ratio in ratios.items():
-            print(f"chunk latency {name} / dp (p50, same run): {ratio:.2f}x (budget {LATENCY_BUDGET_RATIO:.2f}x) "
-                  f"{_verdict(ratio <= LATENCY_BUDGET_RATIO)}")
-        record["latency_ratio_vs_dp"] = ratios
+        record["latency_ratio_vs_dp"] = _print_policies(cfg, record["policies"])
     if "policies" in record and "step" in record:
         proj = comparison_projection(cfg, record)
         record["comparison_projection"] = proj
@@ -473,6 +217,95 @@ def run(cfg: BenchConfig) -> dict[str, Any]:
         cfg.json.write_text(_json.dumps(record, indent=1) + "\n")
         print(f"\nwrote {cfg.json}")
     return record
+
+
+def _time_step(cfg: BenchConfig, env_id: str) -> dict[str, Any]:
+    """(a): the control-step times of the task env and the baseline, and their ratios."""
+    print(f"control-step timing: {env_id} vs {BASELINE_ENV_ID}, {cfg.repeats} interleaved repeats "
+          f"x {cfg.steps} steps after {cfg.warmup} warm-up")
+    ours, base = measure_step_times(
+        [env_id, BASELINE_ENV_ID], steps=cfg.steps, repeats=cfg.repeats, warmup=cfg.warmup,
+        seed=cfg.seed, log=print,
+    )
+    ratio = ours["median_s"] / base["median_s"]
+    # Back-to-back repeats share the machine's state, so their ratio is steadier than the ratio
+    # of medians on a noisy (virtual) machine; recorded alongside, the verdict uses ``ratio``.
+    paired = [a["mean_s"] / b["mean_s"] for a, b in zip(ours["repeats"], base["repeats"])]
+    return {
+        "ours": ours, "baseline": base, "ratio": ratio, "paired_ratios": paired,
+        "paired_ratio_median": statistics.median(paired), "budget_ratio": STEP_BUDGET_RATIO,
+        "within_budget": ratio <= STEP_BUDGET_RATIO,
+    }
+
+
+def _time_policies(cfg: BenchConfig) -> dict[str, dict]:
+    """(c): every ``--policy``'s chunk latency (interleaved) and training throughput."""
+    from srdp_bench.policy_bench import latency_key, measure_chunk_latencies, measure_train_throughput
+
+    names = list(dict.fromkeys(cfg.policy))
+    print(f"policies {', '.join(names)}: action-chunk latency ({cfg.chunks} chunks after {cfg.chunk_warmup} "
+          f"warm-up, interleaved chunk by chunk)")
+    checkpoints = policy_checkpoints(cfg)
+    backends = list(dict.fromkeys(cfg.sampling))
+    lats = measure_chunk_latencies(names, cfg.task, checkpoints, chunks=cfg.chunks, warmup=cfg.chunk_warmup,
+                                   seed=cfg.seed, env_kwargs=ENV_KWARGS, stage=latency_stage(cfg),
+                                   backends=backends)
+    out = {}
+    for name in names:
+        print(f"policy {name}: training throughput ({cfg.train_steps} steps, {cfg.train_threads} threads)")
+        thr = measure_train_throughput(name, cfg.task, checkpoints.get(name), steps=cfg.train_steps,
+                                       warmup=cfg.train_warmup, threads=cfg.train_threads)
+        for key in (latency_key(name, backend, backends) for backend in backends):
+            out[key] = {"chunk_latency": lats[key], "train_throughput": thr}
+    return out
+
+
+def _print_step(step: dict) -> None:
+    ours, base, ratio = step["ours"], step["baseline"], step["ratio"]
+    print()
+    print(f"{'env':<26}{'median ms/step':>15}{'min':>9}{'max':>9}{'make s':>9}")
+    for res in (ours, base):
+        print(f"{res['env_id']:<26}{res['median_s'] * 1e3:>15.3f}{res['min_s'] * 1e3:>9.3f}"
+              f"{res['max_s'] * 1e3:>9.3f}{res['make_s']:>9.2f}")
+    print(f"ratio ours/baseline: {ratio:.2f}x (budget {STEP_BUDGET_RATIO:.2f}x) {_verdict(step['within_budget'])}")
+    print(f"median of per-repeat ratios: {step['paired_ratio_median']:.2f}x")
+
+
+def _print_expert(ex: dict) -> None:
+    print()
+    print(f"{'expert episode':<26}{'wall s':>9}{'steps':>8}{'success':>9}")
+    for ep in ex["episodes"]:
+        print(f"{'seed ' + str(ep['seed']):<26}{ep['wall_s']:>9.2f}{ep['steps']:>8}{str(ep['success']):>9}")
+    print(f"slowest episode: {ex['max_s']:.2f} s (budget {EXPERT_BUDGET_S:.0f} s) {_verdict(ex['within_budget'])}")
+
+
+def _print_policies(cfg: BenchConfig, policies: dict[str, dict]) -> dict[str, float]:
+    """The policy table, the parts' times and the budgets; returns the latency ratios to DP."""
+    print()
+    print(f"{'policy':<20}{'chunk p50 ms':>13}{'p95 ms':>9}{'ms/step':>9}{'threads':>9}"
+          f"{'train samples/s':>17}{'threads':>9}")
+    for name, r in policies.items():
+        lat, thr = r["chunk_latency"], r["train_throughput"]
+        print(f"{name:<20}{lat['p50_ms']:>13.2f}{lat['p95_ms']:>9.2f}{lat['per_step_ms']:>9.2f}{lat['threads']:>9}"
+              f"{thr['samples_per_s']:>17.1f}{thr['threads']:>9}")
+    print(f"(latency episodes start in: {latency_stage(cfg) or 'the workflow start'}; ms/step = mean over every act call)")
+    for name, r in policies.items():
+        for part, st in r["chunk_latency"].get("parts", {}).items():
+            line = (f"{name} {part} per chunk: p50 {st['p50_ms']:.3f} ms, p95 {st['p95_ms']:.3f} ms, "
+                    f"max {st['max_ms']:.3f} ms")
+            if part == "projection":
+                line += f" (budget {PROJECTION_BUDGET_MS:.0f} ms at p95) {_verdict(st['p95_ms'] <= PROJECTION_BUDGET_MS)}"
+            print(line)
+    for name, r in policies.items():
+        lat = r["chunk_latency"]
+        if lat["policy"] == "dp" and lat["sampling"] == "frozen" and lat["threads"] == 1:
+            print(f"chunk latency {name} p50: {lat['p50_ms']:.1f} ms (budget {CHUNK_BUDGET_MS:.0f} ms) "
+                  f"{_verdict(lat['p50_ms'] <= CHUNK_BUDGET_MS)}")
+    ratios = latency_ratios(policies)
+    for name, ratio in ratios.items():
+        print(f"chunk latency {name} / dp (p50, same run): {ratio:.2f}x (budget {LATENCY_BUDGET_RATIO:.2f}x) "
+              f"{_verdict(ratio <= LATENCY_BUDGET_RATIO)}")
+    return ratios
 
 
 def comparison_projection(cfg: BenchConfig, record: dict[str, Any]) -> dict:
