@@ -1,6 +1,6 @@
 """Time one 16-step chunk of a shipped checkpoint's denoiser under eager, frozen and torch.compile.
 
-A developer's probe behind the README's note on torch.compile (issue 20: a chunk p50 <= 20 ms on
+A developer's probe behind the note on torch.compile in docs/results.md (SRDP, Latency) (issue 20: a chunk p50 <= 20 ms on
 one thread). Each variant runs the checkpoint's denoiser 16 times at batch one (the DDIM timesteps
 of the policy, a fixed input), chunk by chunk in turn so that every variant sees the same machine
 load; the medians are printed in ms with each variant's largest deviation from eager.

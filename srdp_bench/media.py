@@ -34,7 +34,7 @@ class MediaConfig:
     task: str = "all"
     """task name (coating, inner) or all"""
     seed: int = 5001
-    """episode seed (5001: the first seed of the README's expert table; not a protocol seed)"""
+    """episode seed (5001: the first of the illustration seeds 5001-5024; not a protocol seed)"""
     out: Path = Path("docs/figures")
     """folder for <task>_episode.gif"""
     from_video: Optional[Path] = None

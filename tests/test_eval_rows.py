@@ -80,7 +80,7 @@ def test_shipped_protocols():
         for task, tp in proto.tasks.items():
             seen += [s for g in tp.seeds for s in g]
     assert len(seen) == len(set(seen)), "protocol seeds must be disjoint across tasks and protocols"
-    reserved = set(range(0, 2001)) | set(range(5001, 5025))      # tests/demos and the README expert table
+    reserved = set(range(0, 2001)) | set(range(5001, 5025))      # tests/demos and the illustration seeds (the README GIFs)
     assert not reserved & set(seen)
     stages = {t: load_task_config(t).stage_names for t in ("coating", "inner")}
     assert abl.tasks["coating"].workflow == ("auxiliary_stabilisation", "circular_hole_polishing")

@@ -107,6 +107,66 @@ def test_committed_leaderboard_validates_and_readme_is_current():
         "leaderboard/README.md is stale: run python -m srdp_bench.leaderboard render"
 
 
+def test_committed_generated_blocks_of_readme_and_results_are_current():
+    records = LB.load_records(REPO / "leaderboard")
+    for path, text in LB.generated_docs(REPO, records).items():
+        assert path.read_bytes().decode("utf-8") == text, \
+            f"the generated block of {path.relative_to(REPO)} is stale: run python -m srdp_bench.leaderboard render"
+    readme = LB.readme_block(records)
+    assert "[docs/results.md](docs/results.md)" in readme and "](leaderboard/runs/" in readme
+    results = LB.results_block(records)
+    assert "](../leaderboard/runs/" in results and "](runs/" not in results
+    assert "### Provenance of these records" in results
+
+
+def _doc_copy(tmp_path: Path) -> Path:
+    """A copy of the repository's leaderboard, README.md and docs/results.md under ``tmp_path``."""
+    shutil.copytree(REPO / "leaderboard", tmp_path / "leaderboard")
+    (tmp_path / "docs").mkdir()
+    for rel in LB.GENERATED_DOCS:
+        shutil.copyfile(REPO / rel, tmp_path / rel)
+    return tmp_path
+
+
+def test_render_replaces_a_stale_block_and_keeps_every_byte_outside_it(tmp_path):
+    repo = _doc_copy(tmp_path)
+    before, after = "# Doc\r\n\ntext before ünïcode\n\n", "\ntext after\n  trailing spaces  \n"
+    stale = f"{LB.BEGIN_GENERATED}\nold table | 1 |\n{LB.END_GENERATED}\n"
+    for rel in LB.GENERATED_DOCS:
+        (repo / rel).write_bytes((before + stale + after).encode("utf-8"))
+    written = LB.render_files(repo / "leaderboard", docs=True)
+    records = LB.load_records(repo / "leaderboard")
+    assert set(written) == {repo / "leaderboard" / "README.md", *(repo / rel for rel in LB.GENERATED_DOCS)}
+    for rel, fn in LB.GENERATED_DOCS.items():
+        text = (repo / rel).read_bytes().decode("utf-8")
+        assert text.startswith(before + LB.BEGIN_GENERATED + "\n") and text.endswith(LB.END_GENERATED + "\n" + after)
+        assert "old table" not in text and fn(records).strip("\n") in text
+    # current blocks: nothing rewritten but the leaderboard's own README
+    assert LB.render_files(repo / "leaderboard", docs=True) == [repo / "leaderboard" / "README.md"]
+    # a leaderboard other than this checkout's leaves the docs next to it alone
+    (repo / "README.md").write_text("no markers\n")
+    LB.render(repo / "leaderboard")
+    assert (repo / "README.md").read_text() == "no markers\n"
+
+
+@pytest.mark.parametrize("body", ["no markers at all\n", "{B}\nonly the beginning\n", "{E}\n{B}\n",
+                                  "{B}\n{E}\n{B}\n{E}\n"])
+def test_missing_or_unbalanced_markers_are_a_one_line_error_naming_the_file(tmp_path, body):
+    repo = _doc_copy(tmp_path)
+    results = repo / "docs" / "results.md"
+    results.write_text(body.format(B=LB.BEGIN_GENERATED, E=LB.END_GENERATED))
+    readme = (repo / "README.md").read_bytes()
+    board = (repo / "leaderboard" / "README.md").read_bytes()
+    with pytest.raises(LB.LeaderboardError) as exc:
+        LB.render_files(repo / "leaderboard", docs=True)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(results) in msg and "markers" in msg
+    # nothing was written: the check comes before any write
+    assert (repo / "README.md").read_bytes() == readme and (repo / "leaderboard" / "README.md").read_bytes() == board
+    with pytest.raises(LB.LeaderboardError, match="README.md: generated-block markers"):
+        LB.replace_generated("text\n", "block", "README.md")
+
+
 def test_committed_schema_is_valid_draft_2020_12():
     from jsonschema import Draft202012Validator
 

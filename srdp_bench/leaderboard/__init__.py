@@ -7,7 +7,8 @@ Modules: :mod:`.record` (constants, derived content, building a record from a ru
     python -m srdp_bench.leaderboard add runs/expert_all [--run-id ID] [--command "python -m ..."]
     python -m srdp_bench.leaderboard add runs/expert_again --supersedes OLD_RUN_ID   # a re-measurement
     python -m srdp_bench.leaderboard validate [PATH ...]       # default: leaderboard/
-    python -m srdp_bench.leaderboard render                    # writes leaderboard/README.md
+    python -m srdp_bench.leaderboard render                    # writes leaderboard/README.md and the
+                                                               # generated blocks of README.md, docs/results.md
     python -m srdp_bench.leaderboard refresh                   # recompute summaries after a metrics change
 
 Layout (``leaderboard/``):
@@ -17,6 +18,11 @@ Layout (``leaderboard/``):
 * ``runs/<run-id>.rows.jsonl.gz``: that run's per-episode rows (the harness's ``episodes.jsonl``
   rows of every task, protocol order, one compact JSON object per line), gzip-compressed;
 * ``README.md``: the rendered tables (:func:`render_markdown`).
+
+Rendering this checkout's ``leaderboard/`` also rewrites the lines between the marker lines
+:data:`BEGIN_GENERATED` and :data:`END_GENERATED` of the repository's ``README.md``
+(:func:`readme_block`) and ``docs/results.md`` (:func:`results_block`), leaving everything else in
+those files as it is (:func:`replace_generated`, :func:`render_files`).
 
 A record's results are never copied from a run's ``summary.json``: :func:`build_record` computes
 them from the rows with :func:`srdp_bench.evaluation.metrics.summarize` (the leaderboard keeps the
@@ -60,7 +66,8 @@ from .validate import (  # noqa: F401
     check_schema, superseded, validate,
 )
 from .render import (  # noqa: F401
-    load_records, render_markdown, render, refresh,
+    load_records, render_markdown, render, render_files, refresh, BEGIN_GENERATED, END_GENERATED, GENERATED_DOCS,
+    readme_block, results_block, replace_generated, generated_docs,
 )
 from .cli import (  # noqa: F401
     AddCmd, ValidateCmd, RefreshCmd, RenderCmd, main,

@@ -13,7 +13,7 @@ import tyro
 
 
 from .record import LeaderboardError, ROWS_SUFFIX
-from .render import refresh, render
+from .render import refresh, render_files
 from .store import add
 from .validate import validate
 
@@ -57,7 +57,8 @@ class RefreshCmd:
 
 @dataclass
 class RenderCmd:
-    """Validate, then write README.md (per task: comparison and ablation tables)."""
+    """Validate, then write README.md (per task: comparison and ablation tables); for leaderboard/ of this
+    checkout also the generated blocks of the repository's README.md and docs/results.md."""
 
     root: Optional[Path] = None
     """leaderboard directory (default: leaderboard/ of this checkout)"""
@@ -86,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"refreshed {len(ids)} record(s)" + (": " + ", ".join(ids) if ids else "")
                   + ("; now: python -m srdp_bench.leaderboard render" if ids else ""))
             return 0
-        path = render(cmd.root)
-        print(f"wrote {path}")
+        for path in render_files(cmd.root):
+            print(f"wrote {path}")
         return 0
     except LeaderboardError as exc:
         print(f"error: {exc}", file=sys.stderr)
