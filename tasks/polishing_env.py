@@ -119,8 +119,7 @@ class PolishingTaskEnv(BaseEnv):
         self._flags = flags
         self.raw_names = tuple(dict.fromkeys(SHARED_RAW + self.TASK_RAW))
         p = self.cfg["process"]
-        self.law = RoughnessLaw(p["C"], p["alpha"], p["beta"], p["gamma"], p["F_ref"], p["omega_ref"], p["v_ref"],
-                                p["ra_unit"])
+        self.law = RoughnessLaw.from_process(p)
         self.rates = ProcessRates(p["preston"], p["relax_depth"], p["dust_per_um"],
                                   self.cfg.sections.get("vacuum", {}).get("pickup_rate", 0.0))
         self._np_random_seeded = False

@@ -35,6 +35,12 @@ class RoughnessLaw:
     v_ref: float
     ra_unit: float = 1.0
 
+    @classmethod
+    def from_process(cls, process: dict) -> "RoughnessLaw":
+        """The nominal law of a task file's ``[process]`` section."""
+        p = process
+        return cls(p["C"], p["alpha"], p["beta"], p["gamma"], p["F_ref"], p["omega_ref"], p["v_ref"], p["ra_unit"])
+
     def ra_eq(self, F, omega, v, C=None, alpha=None, beta=None, gamma=None):
         """Equilibrium roughness (um) for force F (N), speed omega (rpm), feed v (m/s); broadcasts."""
         C = self.C if C is None else C

@@ -8,7 +8,8 @@ env's private attributes or its config object to know a task. It names
   targets, indices of omega, v, F and the tool modes), shared by both tasks;
 * the stages: names, kinds, the process stage kinds (``PROCESS_KINDS``, defined once in
   :mod:`.task_config`), each stage's row (limits and thresholds, :class:`~.task_config.StageSpec`);
-* the process presets and the nominal law's parameters (the task file's ``[process]`` section);
+* the process presets (the task file's ``[process]`` section) and the nominal roughness law they
+  define (``law``, a :class:`~.process_sim.RoughnessLaw`);
 * the version, control frequency and the env id the task registers.
 
 Envs publish the same object as ``env.unwrapped.task_spec``.
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from . import process_controller as pc
+from .process_sim import RoughnessLaw
 from .task_config import DATA_DIR, StagesView, StageSpec, TaskConfig, load_task_config
 
 #: short task names -> env ids (the ids the task modules register with gymnasium)
@@ -72,6 +74,11 @@ class TaskSpec(StagesView):
     stages: tuple[StageSpec, ...]
     process: dict[str, Any]
     action: ActionLayout = ACTION_LAYOUT
+
+    @property
+    def law(self) -> RoughnessLaw:
+        """The task file's nominal roughness law (the paper's values; the env perturbs it per episode)."""
+        return RoughnessLaw.from_process(self.process)
 
     @classmethod
     def from_config(cls, name: str, cfg: TaskConfig) -> "TaskSpec":

@@ -18,7 +18,7 @@ from typing import Iterable
 import numpy as np
 import torch
 
-from .monitor import ProcessMonitor, _action_indices
+from .monitor import ProcessMonitor
 from .protocol import Episode
 from .task_info import CATEGORY_NAMES, CHAMFER_KEY, RA_PREFIX, ROW_SCHEMA, TRANSITION_REASONS, TaskInfo, _r
 
@@ -49,7 +49,7 @@ class EpisodeRecorder:
 
     def __init__(self, task_info: TaskInfo, workflow: list[int]):
         self.ti, self.wf = task_info, workflow
-        self.monitor = ProcessMonitor(task_info, _action_indices())
+        self.monitor = ProcessMonitor(task_info)
         S = len(task_info.stage_names)
         self.prompted: dict[int, str] = {}
         self.end_step: dict[int, int] = {}

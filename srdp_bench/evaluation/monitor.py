@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
 from srdp_bench.tasks.task_config import PROCESS_KINDS
 
@@ -38,9 +39,9 @@ class _Stat:
 class ProcessMonitor:
     """Executed-command statistics and feasible-set violations per polish/chamfer stage."""
 
-    def __init__(self, info: TaskInfo, action_idx: dict[str, int]):
+    def __init__(self, info: TaskInfo):
         self.info = info
-        self.ix = action_idx
+        self.layout = info.spec.action
         self.prev: tuple[float, float] | None = None   # (F, v) commanded at the previous step
         self.stats: dict[int, dict] = {}
 
@@ -52,13 +53,14 @@ class ProcessMonitor:
         return self.stats[s]
 
     def step(self, stage: int, a: np.ndarray, force: float, feed: float, rpm: float) -> None:
-        F, v, w = float(a[self.ix["force"]]), float(a[self.ix["feed"]]), float(a[self.ix["omega"]])
+        lay = self.layout
+        F, v, w = float(a[lay.force]), float(a[lay.feed]), float(a[lay.omega])
         prev, self.prev = self.prev, (F, v)
         if not 0 <= stage < len(self.info.stages):
             return
         st = self.info.stages[stage]
         # monitored: the env's process mode (spindle on and a pressing force commanded)
-        if st.kind not in PROCESS_KINDS or a[self.ix["spindle"]] <= 0 or F < self.ix["process_min_force"]:
+        if st.kind not in PROCESS_KINDS or a[lay.spindle] <= 0 or F < lay.process_min_force:
             return
         rec = self._stage(stage)
         rec["steps"] += 1
@@ -88,12 +90,11 @@ class ProcessMonitor:
         rec.setdefault("checked", set()).update(bad)
 
     def nominal_logerr(self, st, F: float, omega: float, v: float) -> float:
-        """log(Ra_eq / target) of the task's nominal law for command (F, omega, v)."""
-        pr, tiny = self.info.process, 1e-6
-        ra = (pr.get("ra_unit", 1.0) * pr["C"] * st.params.get("stage_factor", 1.0)
-              * max(F / pr["F_ref"], tiny) ** pr["alpha"] * max(omega / pr["omega_ref"], tiny) ** pr["beta"]
-              * max(v / pr["v_ref"], tiny) ** pr["gamma"])
-        return math.log(ra / st["target_ra"])
+        """log(Ra_eq / target) of the task's nominal law (``TaskSpec.law``, in float64) for command (F, omega, v)."""
+        law = self.info.law
+        ra = law.ra_eq(*(torch.tensor(x, dtype=torch.float64) for x in (F, omega, v)),
+                       C=law.C * st.params.get("stage_factor", 1.0))
+        return math.log(float(ra) / st["target_ra"])
 
     def to_row(self, workflow: list[int]) -> dict:
         out = {}
@@ -113,8 +114,3 @@ class ProcessMonitor:
         return out
 
 
-def _action_indices() -> dict[str, int]:
-    from srdp_bench.tasks.task_spec import ACTION_LAYOUT as a
-
-    return {"omega": a.omega, "feed": a.feed, "force": a.force, "spindle": a.spindle,
-            "process_min_force": a.process_min_force}

@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable
+from functools import cached_property
+from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from srdp_bench.tasks.task_spec import TaskSpec
 
 ROW_SCHEMA = 1
 CATEGORY_NAMES = ("", "STF", "CSF", "PPF", "OTH")
@@ -28,18 +32,15 @@ def _r(x: float, digits: int = 6) -> float | None:
 # ---------------------------------------------------------------------------- task description
 @dataclass
 class TaskInfo:
-    """What the harness needs to know about a task env (read once per env)."""
+    """What the harness needs to know about a task env (read once per env): the task's published
+    :class:`~srdp_bench.tasks.task_spec.TaskSpec` (stages, limits, nominal law, action layout) and
+    what only the env instance says (its id, flag and raw signal names, action bounds)."""
 
     task: str
     env_id: str
-    version: str
-    stage_names: tuple[str, ...]
-    kinds: tuple[str, ...]
-    stages: tuple          # the env config's StageSpec rows
+    spec: "TaskSpec"
     flag_names: tuple[str, ...]
     raw_names: tuple[str, ...]
-    dt: float
-    process: dict
     act_low: np.ndarray
     act_high: np.ndarray
 
@@ -48,13 +49,35 @@ class TaskInfo:
         """From what the env publishes: its ``task_spec`` (:mod:`srdp_bench.tasks.task_spec`), flag and
         raw signal names, action space and gymnasium spec."""
         u = env.unwrapped
-        spec = u.task_spec
         space = u.single_action_space
-        return cls(task=task, env_id=u.spec.id if u.spec is not None else type(u).__name__,
-                   version=str(spec.version), stage_names=tuple(spec.stage_names), kinds=tuple(spec.stage_kinds),
-                   stages=tuple(spec.stages), flag_names=tuple(u.flag_names), raw_names=tuple(getattr(u, "raw_names", ())),
-                   dt=float(spec.dt), process=dict(spec.process),
+        return cls(task=task, env_id=u.spec.id if u.spec is not None else type(u).__name__, spec=u.task_spec,
+                   flag_names=tuple(u.flag_names), raw_names=tuple(getattr(u, "raw_names", ())),
                    act_low=np.asarray(space.low, dtype=np.float64), act_high=np.asarray(space.high, dtype=np.float64))
+
+    # the spec's facts the rows name (read once)
+    @cached_property
+    def version(self) -> str:
+        return str(self.spec.version)
+
+    @cached_property
+    def stages(self) -> tuple:
+        return tuple(self.spec.stages)
+
+    @cached_property
+    def stage_names(self) -> tuple[str, ...]:
+        return tuple(self.spec.stage_names)
+
+    @cached_property
+    def kinds(self) -> tuple[str, ...]:
+        return tuple(self.spec.stage_kinds)
+
+    @cached_property
+    def dt(self) -> float:
+        return float(self.spec.dt)
+
+    @cached_property
+    def law(self):
+        return self.spec.law
 
     def workflow_indices(self, workflow: Iterable[str] | None) -> list[int]:
         if workflow is None:
