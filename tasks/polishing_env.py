@@ -4,15 +4,19 @@ A task subclass supplies its scene (workpiece, regions, extra bodies), its geome
 face is relative to the worked surface) and the stage kinds only it has; this module owns what
 every task shares:
 
-* the action interface (sanitising, the process controller, the env's own IK for both arms);
-* measurements: substep-averaged SAPIEN contact forces (``ContactMeter``), the normal polishing force
-  with sensor noise, the feed from the disc face's displacement, the left arm's support force, and
-  the vibration of the compliant mount that polishing load excites;
-* the true process on every surface region (``process_sim``) and the polishing accumulators;
-* one stage object per row of the stage table (``tasks/stage_kinds.py``: completion, quality
+* here: configuration, episode resets (robots, mount, the true process on every surface region),
+  the action interface (sanitising, the process controller, the env's own IK for both arms), the
+  workpiece frame, the task hooks and what the env publishes (``task_spec``);
+* ``tasks/process_measurements.py`` (``ProcessMeasurements``): what a control step measures:
+  substep-averaged SAPIEN contact forces (``ContactMeter``), the normal polishing force with sensor
+  noise, the feed from the disc face's displacement, the left arm's support force, the vibration
+  of the compliant mount that polishing load excites, the process on every region, and the
+  current stage's completion for the stage tracker;
+* ``tasks/stage_kinds.py``: one stage object per row of the stage table (completion, quality
   checks and flags, entry states, each kind in its own class; the task's ``STAGE_CLASSES`` names them);
-* the stage tracker, info, observations, prompting entry states for process stages, and the task
-  state saved in ``get_state_dict`` for replay.
+* ``tasks/entry_states.py`` (``EntryStates``): ``prompt_stage`` and ``skip_to_stage`` for the harness;
+* ``tasks/env_outputs.py`` (``EnvOutputs``): the observation's task part, the flat state's layout,
+  ``info`` and the task state saved in ``get_state_dict`` for replay.
 
 Action: one flat Box (18,), the paper's a_t, applied at ``control_freq`` (20 Hz); bounds in the
 task file's ``[action]`` section, indices in ``tasks/process_controller.py``:
@@ -46,7 +50,6 @@ Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (b
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import gymnasium as gym
 import numpy as np
@@ -59,19 +62,17 @@ from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 
 from .arm_ik import ArmIK
-from .contact_meter import ContactMeter
-from .process_controller import ACTION_DIM, I_VACUUM, ProcessController, action_bounds, sanitize
+from .entry_states import EntryStates
+from .env_outputs import EnvOutputs
+from .process_controller import ACTION_DIM, ProcessController, action_bounds, sanitize
+from .process_measurements import ProcessMeasurements
 from .process_sim import ProcessRates, RoughnessLaw, SurfaceRegion
 from .rotations import matrix_to_quat, quat_to_matrix
-from .stage_kinds import LEFT_DOWN, N_SHARED_ACC, N_SHARED_TIMERS, ProcessStage, StageKind, frame_with_z
+from .stage_kinds import N_SHARED_ACC, N_SHARED_TIMERS, ProcessStage, StageKind
 from .stage_tracker import StageTracker
 from .task_config import TaskConfig, load_task_config
 from .task_spec import TaskSpec
 
-SPINDLE_ON_RPM = 500.0     # rpm above which the spindle counts as running
-TOUCH_FORCE = 0.5          # N: measured force that counts as contact
-SUPPORT_NEAR_PAD = 0.05    # m: left TCP this close to the pad top counts as supporting
-ENTRY_IK_PASSES = 4
 # Flags and raw signals the shared stage kinds report; tasks append their own.
 SHARED_FLAGS = ("edge_cut", "contact_unstable", "support_unstable", "over_polished", "roughness_out_of_band",
                 "under_covered")
@@ -79,7 +80,7 @@ SHARED_RAW = ("coverage", "ra_logerr_max", "ra_logerr_min", "depth_max", "edge_c
               "contact_loss", "vibration_max", "support_force", "mean_force", "mean_feed")
 
 
-class PolishingTaskEnv(BaseEnv):
+class PolishingTaskEnv(ProcessMeasurements, EntryStates, EnvOutputs, BaseEnv):
     """Base of the polishing tasks; see the module docstring. Subclasses set ``task_file`` and the hooks."""
 
     SUPPORTED_ROBOTS = [("srdp_panda_gripper", "srdp_panda_spindle")]
@@ -350,11 +351,6 @@ class PolishingTaskEnv(BaseEnv):
     def right(self):
         return self.agent.agents[1]
 
-    def disc_face(self) -> torch.Tensor:
-        """World position (N, 3) of the (compressed) disc face centre."""
-        tcp = self.pose_of(self.right.tcp)
-        axis = quat_to_matrix(tcp.q)[:, :, 2]
-        return tcp.p - axis * self.right.head_compression.unsqueeze(-1)
 
     # ------------------------------------------------------------------ stepping
     def _step_action(self, action):
@@ -386,9 +382,6 @@ class PolishingTaskEnv(BaseEnv):
         ``force`` re-applies the drive gains even without a mode switch."""
         self.right.set_head_drive(bool(self.controller.process_mode.any()), self.controller.head_target(), force)
 
-    def _support_vector(self, forces: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(N, 3) N: the contact force on the gripper arm from the workpiece (the ``support_*`` pairs)."""
-        return sum(f for k, f in forces.items() if k.startswith("support_"))
 
     def _init_refs(self):
         need = ~self.ref_ready
@@ -414,48 +407,7 @@ class PolishingTaskEnv(BaseEnv):
             out[key] = cmd
         return out
 
-    def _before_simulation_step(self):
-        m = self.cfg["mount"]
-        self.sim_time += 1.0 / self.cfg.sim_freq
-        excited = bool((self.excite_amp != 0).any())
-        if not excited and self._mount_at_rest:
-            return
-        phase = 2 * math.pi * m["excite_freq"] * (self.sim_time - 1.0 / self.cfg.sim_freq)
-        target = self.excite_amp * torch.sin(phase) + self._mount_bias()
-        if self.gpu_sim_enabled:
-            self.mount_joint.set_drive_target(target)
-        else:   # the physx joint directly: the batched wrapper costs ~50 us per call on one env
-            self.mount_joint._objs[0].set_drive_target(float(target[0]))
-        self._mount_at_rest = not excited
-
-    def _after_simulation_step(self):
-        self._sim_version += 1
-        self.contacts.accumulate()
-
-    @property
-    def contacts(self) -> ContactMeter:
-        """Substep-averaged contact forces of the pairs the task measures (built on first use)."""
-        if self._contacts is None:
-            self._contacts = ContactMeter(self.scene, self._contact_pairs(), self.device)
-        return self._contacts
-
-    @staticmethod
-    def _lockin_rows(window: int, freq_hz: float, dt: float) -> torch.Tensor:
-        """(window, 2) matrix taking a window of mount displacement samples (m, oldest first, one per
-        control step ``dt`` s) to the least-squares sine and cosine amplitudes at ``freq_hz`` of the
-        fit ``z = a + b k + c sin(w k dt) + d cos(w k dt)``; the vibration amplitude is ``|(c, d)|``.
-
-        This is what a vibration monitor tuned to the excitation does (a band-pass or tracking filter
-        on an accelerometer at the mount): a steady sinusoid of amplitude A reads A exactly, and the
-        offset and drift terms absorb the slow sag and most of a one-step shift of it (a 1 mm step
-        inside the 20-step window reads 0.04-0.12 mm depending on where it falls; the
-        step-difference RMS this replaces read 0.21 mm wherever it fell).
-        """
-        k = torch.arange(window, dtype=torch.float64)
-        ph = 2 * math.pi * freq_hz * dt * k
-        X = torch.stack([torch.ones_like(k), k / window, torch.sin(ph), torch.cos(ph)], dim=1)
-        return torch.linalg.pinv(X)[2:4].T.to(torch.float32)
-
+    # ------------------------------------------------------------------ task hooks
     def _contact_pairs(self) -> dict[str, tuple]:
         """Hook: name -> (body, body) pairs to measure: the disc on the worked surfaces named ``head*``
         (their sum is the polishing contact) and the left arm on the workpiece named ``support_*``."""
@@ -467,209 +419,17 @@ class PolishingTaskEnv(BaseEnv):
         ``SurfaceRegion.edge_distance`` / ``patch_weights``)."""
         raise NotImplementedError
 
-    def _after_control(self, a: torch.Tensor):
-        cfg, dt = self.cfg, self.cfg.dt
-        tool = cfg["tool"]
-        N, d = self.num_envs, self.device
-        # --- measurements
-        face_l = self.to_local(self.disc_face())
-        height, n_l, coords = self._locate(face_l)
-        n_w = self.to_world(n_l, vec=True)
-        forces = self.contacts.read()
-        f_vec = sum(f for k, f in forces.items() if k.startswith("head"))
-        g = torch.Generator(device="cpu").manual_seed(int(self._episode_seed[0]) * 100003 + int(self.elapsed_steps[0]))
-        noise = torch.randn(N, generator=g).to(d) * tool["force_noise"]
-        f_true = (f_vec * n_w).sum(-1).abs()
-        self.force_meas = torch.where(f_true > 1e-3, (f_true + noise).clamp(min=0.0), torch.zeros_like(f_true))
-        # feed = tangential displacement of the disc face over the step, in the local frame (the
-        # instantaneous link velocity at the step's end under-reads the PD arm's stop-and-go motion)
-        disp = face_l - self.face_prev
-        tang = disp - (disp * n_l).sum(-1, keepdim=True) * n_l
-        self.feed_meas = torch.linalg.norm(tang, dim=-1) / dt
-        self.face_prev = face_l
-        rpm = self.controller.spindle_rpm
-        touching = (height < tool["contact_gap"]) & (self.force_meas > TOUCH_FORCE)
-        spinning = rpm > SPINDLE_ON_RPM
-        # left support on the pad
-        self.support_force = torch.linalg.norm(self._support_vector(forces), dim=-1)
-        near_pad = torch.linalg.norm(self.to_local(self.pose_of(self.left.tcp).p) - self._pad_top, dim=-1) < SUPPORT_NEAR_PAD
-        self.holding = near_pad & (self.support_force > 1.0)
-        self._set_press_mode(near_pad)
-        # workpiece vibration amplitude (m) at the excitation frequency over the last window of mount
-        # displacement (see _lockin_rows): the mount's sag stepping when the disc touches down or the
-        # press force changes is a shift of its rest point, not vibration, and stays out of it
-        z = self.mount.get_qpos()[:, 0]
-        self.vib_hist = torch.cat([self.vib_hist[:, 1:], z.unsqueeze(1)], dim=1)
-        self.vibration = torch.linalg.norm(self.vib_hist @ self._vib_lockin, dim=-1)
-        # --- process on each region
-        activity = torch.zeros(N, len(self.cfg.stages), dtype=torch.bool, device=d)
-        activity[:, self._stab_idx] = self.holding
-        law = self.law_params.unbind(1)
-        polishing_any = torch.zeros(N, dtype=torch.bool, device=d)
-        cur = self.tracker.stage
-        for h in self._process_handlers:
-            polishing = h.work(touching, spinning, coords[h.st["region"]], height, law, a)
-            polishing_any |= polishing
-            activity[:, h.index] = polishing
-        self._task_update(a, forces, activity)
-        self.activity = activity
-        # --- completion of the current stage
-        complete = self._completion(cur, dt)
-        self.tracker.step(activity, complete, self._evaluate_stage)
-        ended_now = self.tracker.stage != cur
-        if ended_now.any():
-            self.acc[ended_now] = 0
-            self.timers[ended_now] = 0
-        polish_load = torch.where(polishing_any, self.force_meas * (rpm / self.law.omega_ref), torch.zeros_like(rpm))
-        self.excite_amp = cfg["mount"]["excite_gain"] * polish_load
-
     def _task_update(self, a: torch.Tensor, forces: dict[str, torch.Tensor], activity: torch.Tensor) -> None:
         """Hook: measure the task's own stage kinds and set their columns of ``activity`` (N, S) in place."""
 
-    def _completion(self, cur: torch.Tensor, dt: float) -> torch.Tensor:
-        """(N,) the current stage ``cur`` (N,) of each env is complete (its stage object's rule)."""
-        complete = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        for h in self.stage_handlers:
-            mine = cur == h.index
-            if mine.any():
-                complete |= mine & h.completion(mine, dt)
-        return complete
+    def _object_poses(self) -> dict[str, torch.Tensor]:
+        """Hook: task object poses (N, 7) for state observation modes."""
+        return {}
 
-    def _evaluate_stage(self, s: int, mask: torch.Tensor):
-        """The tracker's evaluator: stage ``s``'s (success, flags, raw) from its stage object."""
-        return self.stage_handlers[s].evaluate()
+    def _task_info(self, info: dict) -> None:
+        """Hook: add the task's own info entries."""
 
-    # ------------------------------------------------------------------ harness hooks
-    def prompt_stage(self, env_idx: torch.Tensor | None = None) -> None:
-        """Advance ``env_idx`` (default all) to the entry state of their current stage.
-
-        The paper prompts methods that cannot transition. Here the workflow already moved on when
-        the previous stage ended, so the prompt marks the stage as reached by prompting, restarts
-        its clock and accumulators, and moves the scene into the stage's entry configuration
-        (CPU backend, one env): the stage object's ``enter`` (``tasks/stage_kinds.py``).
-        """
-        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        mask[slice(None) if env_idx is None else env_idx] = True
-        self.tracker.prompt(mask)
-        self.acc[mask] = 0
-        self.timers[mask] = 0
-        if not mask.any() or self.tracker.workflow_done[mask].all():
-            return
-        if self.gpu_sim_enabled:
-            raise NotImplementedError("prompt_stage entry states are built on the CPU backend only")
-        self.stage_handlers[int(self.tracker.stage[0])].enter()
-        self._sim_version += 1
-        self.ref_ready[:] = False
-        self._init_refs()
-
-    def _press_pad(self) -> None:
-        """Entry state that a successful stabilisation leaves: the closed gripper pressing the pad.
-
-        The TCP is put ``entry_clearance`` above the pad top with its joint drives aimed
-        ``entry_depth`` below it in press mode, then the physics settles for ``entry_settle_s``
-        (no control step, no process) so the press force is in the stabilisation band when the
-        policy takes over; ``support_force`` is measured over the last substeps."""
-        pr = self.cfg["press"]
-        top = self.to_world(self._pad_top.to(self.device))
-        R = LEFT_DOWN.unsqueeze(0)
-        self._teleport_tcp(0, top + torch.tensor([[0.0, 0.0, pr["entry_clearance"]]]), R, finger=0.0)
-        arm, ik = self.left, self.arm_ik[0]
-        target = Pose.create_from_pq(top - torch.tensor([[0.0, 0.0, pr["entry_depth"]]]) - arm.robot.pose.p,
-                                     matrix_to_quat(R))
-        q = arm.robot.get_qpos().clone()
-        q[:, ik.arm_idx] = ik.solve(target)
-        arm.robot.set_joint_drive_targets(q, joints=arm.robot.active_joints)
-        self._set_press_mode(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
-        n = max(1, round(pr["entry_settle_s"] * self.cfg.sim_freq))
-        for k in range(n):
-            if k == n - 3:
-                self.contacts.clear()
-            self.scene.step()
-            self.contacts.accumulate()
-        self.support_force = torch.linalg.norm(self._support_vector(self.contacts.read()), dim=-1)
-        self._sim_version += 1
-        self._frame_cache = None
-
-    def skip_to_stage(self, target: int, env_idx: torch.Tensor | None = None) -> None:
-        """Jump ``env_idx`` (default all) over the stages before ``target`` without judging them
-        (``info["skipped"]``) and build ``target``'s entry state as ``prompt_stage`` does; the
-        harness uses this for the paper's simplified ablation workflows. ``target`` may be the
-        number of stages (the rest of the workflow is skipped).
-
-        The region of each jumped process stage is left as a passed stage leaves it
-        (:meth:`~tasks.process_sim.SurfaceRegion.finish_as_passed`: worked, at the target Ra, a
-        chamfer deburred and in band), so the observation's ``surface_finish`` reads it as done,
-        as it would after that stage in the full workflow."""
-        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        mask[slice(None) if env_idx is None else env_idx] = True
-        jumped = self.tracker.skip_to(mask, target)
-        for h in self.stage_handlers:
-            h.finish_skipped(jumped[:, h.index])
-        self.acc[mask] = 0
-        self.timers[mask] = 0
-        if int(target) < len(self.cfg.stages):
-            self.prompt_stage(env_idx)
-
-    def _retract_point(self) -> torch.Tensor:
-        """(1, 3) world point where the spindle arm waits out of the way (above its own base)."""
-        return torch.tensor([self.cfg["layout"]["right_base"]]) + torch.tensor([[0.45, 0.0, 0.33]])
-
-    def _retract_spindle(self) -> None:
-        """Entry-state helper: the spindle arm's TCP at ``_retract_point``, tool axis down."""
-        self._teleport_tcp(1, self._retract_point(), frame_with_z(torch.tensor([[0.0, 0.0, -1.0]])))
-
-    def _teleport_tcp(self, arm: int, p_world: torch.Tensor, R_world: torch.Tensor, finger: float | None = None) -> None:
-        """Put arm ``arm``'s TCP at p_world (1, 3) with rotation R_world (1, 3, 3) by IK, at rest.
-
-        ``finger``: gripper finger joint position (m per finger) for the gripper arm; drive targets
-        are set to the new configuration so the arm holds it until the next action.
-        """
-        agent, ik = self.agent.agents[arm], self.arm_ik[arm]
-        robot = agent.robot
-        base = robot.pose.p
-        target = Pose.create_from_pq(p_world - base, matrix_to_quat(R_world))
-        for _ in range(ENTRY_IK_PASSES):   # each IK pass starts from the last; far targets need a few
-            q = robot.get_qpos().clone()
-            q[:, ik.arm_idx] = ik.solve(target)
-            if finger is not None:
-                q[:, -2:] = finger
-            robot.set_qpos(q)
-        robot.set_qvel(torch.zeros_like(q))
-        robot.set_joint_drive_targets(q, joints=robot.active_joints)
-
-    # ------------------------------------------------------------------ obs / info / reward
-    def _get_obs_extra(self, info: dict):
-        """Task part of the observation (every mode; object poses in state modes only):
-
-        * ``left_tcp_pose``, ``right_tcp_pose`` (N, 7): TCP poses, world [p m, q wxyz];
-        * ``force`` (N, 1) N: normal polishing force of the spindle head, with sensor noise (the
-          head's force sensor);
-        * ``tool_mode`` (N, 3): spindle rpm / 1000 (tachometer), gripper opening m (finger
-          encoders), vacuum on;
-        * ``support_force`` (N, 1) N: magnitude of the contact force between the gripper arm and
-          the workpiece (the pad press while stabilising), substep-averaged: what the arm's joint
-          torque sensing gives;
-        * ``surface_finish``: per worked region, (N, ``observation.finish_bins``) processed
-          fraction of the region's cells per angular sector about its centre (cells with at least
-          the stage's ``min_dwell`` s of disc contact): what a camera sees as the polished area.
-          It says where the disc has worked, not how rough the surface is.
-        """
-        obs = dict(
-            left_tcp_pose=self.pose_of(self.left.tcp).raw_pose,
-            right_tcp_pose=self.pose_of(self.right.tcp).raw_pose,
-            force=self.force_meas.unsqueeze(1),
-            tool_mode=torch.stack([self.controller.spindle_rpm / 1000.0,
-                                   self.left.robot.get_qpos()[:, -2:].sum(1),
-                                   (self.last_action[:, I_VACUUM] > 0).float()], dim=1),
-        )
-        obs["support_force"] = self.support_force.unsqueeze(1)
-        bins = self.cfg["observation"]["finish_bins"]
-        obs["surface_finish"] = {name: region.finish_map(self.cfg.stages[self.region_stage[name]]["min_dwell"], bins)
-                                 for name, region in self.regions.items()}
-        if self._obs_mode in ("state", "state_dict"):
-            obs.update(self._object_poses())
-        return obs
-
+    # ------------------------------------------------------------------ published
     @property
     def task_spec(self) -> TaskSpec:
         """What this env publishes of its task (:mod:`.task_spec`): action layout, stages with their
@@ -679,119 +439,5 @@ class PolishingTaskEnv(BaseEnv):
             spec = self._task_spec = TaskSpec.from_config(self.cfg.path.stem, self.cfg)
         return spec
 
-    def state_layout(self) -> dict[str, tuple[int, int]]:
-        """Where each key of the observation lies in the flat ``state`` vector, as ``{"agent/<uid>/qpos":
-        (start, stop), ..., "extra/left_tcp_pose": (start, stop), "extra/surface_finish/square": ...}``
-        (ManiSkill flattens the state dict in insertion order). What policies may use to find, e.g.,
-        the TCP positions in a flat observation; checked against the flat size."""
-        obs = self._get_obs_state_dict(self.get_info())
-        layout: dict[str, tuple[int, int]] = {}
-        pos = 0
-
-        def walk(d: dict, prefix: str) -> None:
-            nonlocal pos
-            for k, v in d.items():
-                if isinstance(v, dict):
-                    walk(v, f"{prefix}{k}/")
-                    continue
-                width = 1 if v.dim() == 1 else int(v.shape[-1])
-                layout[prefix + k] = (pos, pos + width)
-                pos += width
-
-        walk(obs, "")
-        total = int(self.single_observation_space.shape[-1]) if self._obs_mode == "state" else pos
-        if pos != total:
-            raise RuntimeError(f"state layout covers {pos} values, the flat state has {total}")
-        return layout
-
-    def workpiece_pose_key(self) -> str:
-        """``state_layout`` key of the pose (p, q wxyz) of the part the process stages work on, published
-        so that a policy can express targets and observations in the workpiece's frame."""
-        return f"extra/{self.WORKPIECE_POSE}"
-
-    def _object_poses(self) -> dict[str, torch.Tensor]:
-        """Hook: task object poses (N, 7) for state observation modes."""
-        return {}
-
-    def evaluate(self) -> dict:
-        tr = self.tracker
-        done = tr.workflow_done
-        all_ok = tr.success.all(dim=1)
-        info = dict(
-            success=done & all_ok, fail=done & ~all_ok, workflow_done=done,
-            stage=tr.stage.clone(), stage_done=tr.done.clone(), stage_success=tr.success.clone(),
-            stage_category=tr.category.clone(), stage_flags=tr.flags.clone(), stage_signals=tr.raw.clone(),
-            transition_done=tr.trans_done.clone(), transition_success=tr.trans_success.clone(),
-            transition_reason=tr.trans_reason.clone(), prompted=tr.prompted.clone(), skipped=tr.skipped.clone(),
-            activity=self.activity.clone(), force=self.force_meas.clone(), feed=self.feed_meas.clone(),
-            spindle_rpm=self.controller.spindle_rpm.clone(), support_force=self.support_force.clone(),
-            vibration=self.vibration.clone(),
-            action_nonfinite=self.counters[:, 0].clone(), action_clipped=self.counters[:, 1].clone(),
-        )
-        self._task_info(info)
-        for name, region in self.regions.items():
-            st = self.cfg.stages[self.region_stage[name]]
-            info[f"ra_points_{name}"] = region.ra_points().clone()
-            info[f"coverage_{name}"] = region.coverage(st["min_dwell"])
-        return info
-
-    def _task_info(self, info: dict) -> None:
-        """Hook: add the task's own info entries."""
-
     def compute_sparse_reward(self, obs, action, info):
         return info["success"].float()
-
-    # ------------------------------------------------------------------ state (for replay)
-    _BUFFERS = ("law_params", "force_meas", "feed_meas", "support_force", "press_mode", "vib_hist", "vibration",
-                "excite_amp", "sim_time", "counters", "acc", "timers", "ref_ready", "face_prev", "activity", "last_action")
-
-    def _task_state(self) -> dict[str, torch.Tensor]:
-        parts = {}
-        for prefix, obj in (("tracker", self.tracker), ("ctrl", self.controller)):
-            for k, v in obj.state_tensors().items():
-                parts[f"{prefix}.{k}"] = v
-        for name, region in self.regions.items():
-            for k, v in region.state_tensors().items():
-                parts[f"{name}.{k}"] = v
-        for k in self._BUFFERS + self.TASK_STATE:
-            parts[k] = getattr(self, k)
-        return {k: v.reshape(self.num_envs, -1).float() for k, v in parts.items()}
-
-    def get_state_dict(self):
-        state = super().get_state_dict()
-        state["task"] = {k: v.clone() for k, v in self._task_state().items()}
-        return state
-
-    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
-        state = dict(state)
-        task = state.pop("task", None)
-        super().set_state_dict(state, env_idx)
-        self._sim_version += 1
-        self._mount_at_rest = False
-        if task is None:
-            return
-        task = {k: torch.as_tensor(np.asarray(v) if not isinstance(v, torch.Tensor) else v, device=self.device)
-                for k, v in task.items()}
-        if env_idx is not None:
-            raise NotImplementedError("partial task-state restore is not supported; restore all envs")
-        restored: dict[str, dict[str, torch.Tensor]] = {}
-        for k, v in task.items():
-            ref_full = self._lookup(k)
-            v = v.reshape(ref_full.shape).to(ref_full.dtype)
-            owner, _, attr = k.partition(".")
-            if attr:
-                restored.setdefault(owner, {})[attr] = v
-            else:
-                setattr(self, k, v.clone())
-        for owner, tensors in restored.items():
-            self._state_owner(owner).load_state_tensors(tensors)
-        self._set_press_mode(self.press_mode.clone(), force=True)   # drive gains follow the restored modes
-        self._apply_flange(force=True)
-
-    def _lookup(self, key: str) -> torch.Tensor:
-        owner, _, attr = key.partition(".")
-        return getattr(self._state_owner(owner), attr) if attr else getattr(self, key)
-
-    def _state_owner(self, owner: str):
-        """The object whose tensors are stored under ``owner.*`` in the task state."""
-        return {"tracker": self.tracker, "ctrl": self.controller}.get(owner) or self.regions[owner]
