@@ -22,6 +22,10 @@ device, or ``--executor ray`` without Ray installed. Ctrl-C stops the run with t
 rows written so far kept (exit status 130).
 Building and running the runs is :mod:`srdp_bench.evaluation.launch`; everything else lives in
 :mod:`srdp_bench.evaluation`. The user guide is ``docs/evaluation.md``.
+
+One module, over 400 lines, because the configs' field docstrings are the CLI's ``--help`` text
+and the plan's checks name those fields; building and running the runs is
+:mod:`srdp_bench.evaluation.launch`.
 """
 
 from __future__ import annotations

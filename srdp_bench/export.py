@@ -28,6 +28,9 @@ complete. An ``--out`` that exists and is not empty is refused unless ``--overwr
 it aside to ``DIR.previous-<UTC time>`` first: nothing is deleted. Bad input (a missing, non-HDF5
 or label-less demo file, a missing or corrupt JSON, an unusable ``--out``) exits with status 2 and
 one line naming the flag or file; pyarrow missing exits with status 1.
+
+One module, over 400 lines, because the LeRobot v3.0 layout (info, episodes, tasks, stats, the
+parquet chunks) is written in one pass that shares its indices.
 """
 
 from __future__ import annotations

@@ -5,6 +5,9 @@ Per-env state machines acting through the action interface; they may read privil
 Human-like variation per episode from the expert's seed: force preference (per process stage)
 inside the feasible band, feed from the nominal law with an error and slow drift, chamfer start
 edge and direction, raster direction, support force, short pauses, transport speed.
+
+One module, over 400 lines, because it is one expert: one state machine whose phases hand the
+scene from stage to stage.
 """
 
 from __future__ import annotations

@@ -45,6 +45,10 @@ Frames: "local" = the workpiece link's frame (``self.workpiece_link``), world z 
 Hook order in a subclass file follows ManiSkill's task files: ``_load_scene`` (bodies, regions,
 ``mount``/``mount_joint``/``workpiece_link``), ``_place_objects``, ``_contact_pairs``, ``_locate``,
 ``_task_update``, ``_object_poses``; its stage kinds are in its ``*_stages`` module.
+
+One module, over 400 lines, because it is the ``BaseEnv`` subclass itself: ManiSkill's hooks
+(configuration, episode init, stepping) in their fixed order, with the measurements, entry states
+and outputs in the mixins named above.
 """
 
 from __future__ import annotations

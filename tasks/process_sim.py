@@ -12,6 +12,9 @@ Model (per cell, per control step of length dt, for the cells under the disc):
 F, omega and v are the *achieved* normal force (N), spindle speed (rpm) and feed (m/s).
 Dust under the vacuum nozzle decays as dust <- dust * exp(-pickup_rate * dt).
 All state is batched: tensors of shape (N, M) for N envs and M cells.
+
+One module, over 400 lines, because the law, the rates, the region geometries and the cell model
+are one model of the process (its ground truth), read together.
 """
 
 from __future__ import annotations

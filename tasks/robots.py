@@ -18,6 +18,9 @@ Generated URDF/SRDF/mesh files are written to :func:`cache_dir`, content-address
 and atomically (temp file + ``os.replace``).  When no render device exists
 (:func:`render_device_available` is False) the URDFs are written without any
 ``<visual>`` so the robots still load in a physics-only process.
+
+One module, over 400 lines, because both robots are built from one set of URDF pieces, controller
+configs and the spindle head's drive, registered together.
 """
 
 from __future__ import annotations

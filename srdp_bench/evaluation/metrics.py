@@ -29,6 +29,10 @@ but their ``ci95`` treats the episode as the unit (:func:`episode_interval`): th
 one episode are not independent.
 Violation rates are fractions of monitored control steps: ``mean`` pooled over all steps,
 ``std`` across groups, ``n`` steps, ``ci95`` ``None`` (steps of one episode are not independent).
+
+One module, over 400 lines, because it is the one place that defines the ``summary.json`` layout:
+every rate, interval and failure table reads the same row fields, and splitting them would spread
+one schema over several files.
 """
 
 from __future__ import annotations

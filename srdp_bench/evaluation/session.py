@@ -20,6 +20,9 @@ its hash, protocol and version, workflow, prompting, step limit, task version, t
   shows one progress bar over their shard files, then merges.
 * ``--executor ray``: :func:`run_spec_with` with the ``run`` of
   :class:`srdp_bench.evaluation.ray_executor.ActorPool`; rows append to ``episodes.jsonl`` here.
+
+One module, over 400 lines, because a run directory's life cycle (fresh start, resume, shards,
+workers, merge, finalize) shares one manifest and one set of file conventions.
 """
 
 from __future__ import annotations

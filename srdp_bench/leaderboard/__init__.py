@@ -66,8 +66,10 @@ from .validate import (  # noqa: F401
     check_schema, superseded, validate,
 )
 from .render import (  # noqa: F401
-    load_records, render_markdown, render, render_files, refresh, BEGIN_GENERATED, END_GENERATED, GENERATED_DOCS,
-    readme_block, results_block, replace_generated, generated_docs,
+    load_records, render_markdown, render, render_files, refresh,
+)
+from .doc_blocks import (  # noqa: F401
+    BEGIN_GENERATED, END_GENERATED, GENERATED_DOCS, readme_block, results_block, replace_generated, generated_docs,
 )
 from .cli import (  # noqa: F401
     AddCmd, ValidateCmd, RefreshCmd, RenderCmd, main,

@@ -1,5 +1,10 @@
 """The shared training loop (:class:`Run`, :func:`train`): data, optimisation, logging, checkpoints,
-resume and periodic evaluation (see :mod:`srdp_bench.training`)."""
+resume and periodic evaluation (see :mod:`srdp_bench.training`).
+
+One module, over 400 lines, because it is the one training loop: data, optimisation, logging,
+checkpoints and resume share the state of :class:`Run`, and bit-identical resume depends on their
+order.
+"""
 
 
 from __future__ import annotations
