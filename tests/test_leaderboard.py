@@ -458,3 +458,32 @@ def test_a_recorded_command_names_no_ones_machine(tmp_path, lb):
     run = make_run(tmp_path / "r")
     rec = json.loads(LB.add(run, lb, run_id="r", command=f"python -m srdp_bench.eval --out {Path.home()}/r").read_text())
     assert rec["provenance"]["command"] == "python -m srdp_bench.eval --out ~/r"
+
+
+# ----------------------------------------------------------------------------- reproduce
+def test_reproduce_compares_a_run_with_a_record_episode_by_episode(tmp_path, capsys):
+    """``srdp-leaderboard reproduce``: what a benchmarker runs to check a record on their machine."""
+    rid = "expert-paper-coating+inner-20261221-dcc073c8"
+    rows = [r for r in LB.record_rows(rid) if r["task"] == "coating"][:2]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text("{}")
+
+    def write(rs):
+        (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rs))
+
+    slower = [dict(r, wall_s=r["wall_s"] * 3, checkpoint="/elsewhere/x.pt") for r in rows]   # not compared
+    write(slower)
+    assert LB.main(["reproduce", str(run), "--record", rid]) == 0
+    out = capsys.readouterr().out
+    assert "2/2 row(s) identical" in out and "46 of the record's episode(s) not in the run" in out
+    write([slower[0], dict(slower[1], steps=slower[1]["steps"] + 1)])
+    assert LB.main(["reproduce", str(run), "--record", rid]) == 1
+    assert f"seed {rows[1]['seed']}: differs in steps" in capsys.readouterr().out
+    write([*slower, dict(slower[0], seed=1)])
+    assert LB.main(["reproduce", str(run), "--record", rid]) == 1
+    assert "seed 1: not in the record" in capsys.readouterr().out
+    assert LB.main(["reproduce", str(run), "--record", "nope"]) == 2
+    assert "no record 'nope'" in capsys.readouterr().err
+    assert LB.main(["reproduce", str(tmp_path / "missing"), "--record", rid]) == 2
+    assert "not a run directory" in capsys.readouterr().err

@@ -2,7 +2,8 @@
 
 Modules: :mod:`.record` (constants, derived content, building a record from a run), :mod:`.store`
 (locked, create-exclusive writes: ``add``), :mod:`.validate`, :mod:`.render` (README and
-``refresh``), :mod:`.cli`. This package re-exports their public names.
+``refresh``), :mod:`.doc_blocks` (the docs' generated blocks), :mod:`.reproduce` (a run against a
+record), :mod:`.cli`. This package re-exports their public names.
 
     python -m srdp_bench.leaderboard add runs/expert_all [--run-id ID] [--command "python -m ..."]
     python -m srdp_bench.leaderboard add runs/expert_again --supersedes OLD_RUN_ID   # a re-measurement
@@ -10,6 +11,7 @@ Modules: :mod:`.record` (constants, derived content, building a record from a ru
     python -m srdp_bench.leaderboard render                    # writes leaderboard/README.md and the
                                                                # generated blocks of README.md, docs/results.md
     python -m srdp_bench.leaderboard refresh                   # recompute summaries after a metrics change
+    python -m srdp_bench.leaderboard reproduce runs/mine --record RUN_ID   # rows identical to a record's?
 
 Layout (``leaderboard/``):
 
@@ -71,6 +73,7 @@ from .render import (  # noqa: F401
 from .doc_blocks import (  # noqa: F401
     BEGIN_GENERATED, END_GENERATED, GENERATED_DOCS, readme_block, results_block, replace_generated, generated_docs,
 )
+from .reproduce import compare, record_rows, run_rows  # noqa: F401
 from .cli import (  # noqa: F401
-    AddCmd, ValidateCmd, RefreshCmd, RenderCmd, main,
+    AddCmd, ValidateCmd, RefreshCmd, RenderCmd, ReproduceCmd, main,
 )

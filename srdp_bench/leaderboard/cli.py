@@ -1,4 +1,4 @@
-"""``python -m srdp_bench.leaderboard`` (``srdp-leaderboard``): add, validate, render, refresh."""
+"""``python -m srdp_bench.leaderboard`` (``srdp-leaderboard``): add, validate, render, refresh, reproduce."""
 
 
 from __future__ import annotations
@@ -64,10 +64,22 @@ class RenderCmd:
     """leaderboard directory (default: leaderboard/ of this checkout)"""
 
 
+@dataclass
+class ReproduceCmd:
+    """Compare a harness run's rows with a record's, episode by episode (exit 1 when one differs)."""
+
+    run_dir: Annotated[Path, tyro.conf.Positional]
+    """run directory written by python -m srdp_bench.eval (one task's, or a --task all one)"""
+    record: str
+    """run id of the record (e.g. srdp-paper-coating+inner-20261221-9af941c2)"""
+    root: Optional[Path] = None
+    """leaderboard directory (default: leaderboard/ of this checkout)"""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     cmd = tyro.extras.subcommand_cli_from_dict({"add": AddCmd, "validate": ValidateCmd, "render": RenderCmd,
-                                                "refresh": RefreshCmd},
+                                                "refresh": RefreshCmd, "reproduce": ReproduceCmd},
                                                args=argv, prog="python -m srdp_bench.leaderboard")
     try:
         if isinstance(cmd, AddCmd):
@@ -82,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"error: {p}", file=sys.stderr)
             print(f"{n} record(s) checked, {len(probs)} problem(s)", file=sys.stderr if probs else sys.stdout)
             return 1 if probs else 0
+        if isinstance(cmd, ReproduceCmd):
+            from .reproduce import report
+
+            return 0 if report(cmd.run_dir, cmd.record, cmd.root) else 1
         if isinstance(cmd, RefreshCmd):
             ids = refresh(cmd.root)
             print(f"refreshed {len(ids)} record(s)" + (": " + ", ".join(ids) if ids else "")
@@ -92,4 +108,4 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except LeaderboardError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2 if isinstance(cmd, (AddCmd, RefreshCmd)) else 1
+        return 2 if isinstance(cmd, (AddCmd, RefreshCmd, ReproduceCmd)) else 1
