@@ -27,10 +27,10 @@ import torch
 import tyro
 
 from srdp_bench.evaluation.metrics import quantile
-from srdp_bench.tasks.process_controller import I_GRIP, I_SPINDLE, I_VACUUM, SL_P_LEFT, SL_P_RIGHT
+from srdp_bench.tasks.task_spec import ACTION_LAYOUT as LAYOUT
 
-ARMS = {"left": SL_P_LEFT, "right": SL_P_RIGHT}
-TOOL_MODES = {"spindle": I_SPINDLE, "gripper": I_GRIP, "vacuum": I_VACUUM}
+ARMS = {"left": LAYOUT.p_left, "right": LAYOUT.p_right}
+TOOL_MODES = {"spindle": LAYOUT.spindle, "gripper": LAYOUT.grip, "vacuum": LAYOUT.vacuum}
 
 
 @dataclass
@@ -80,7 +80,7 @@ def measure_fit(cfg: FitConfig) -> dict:
                          f"{cfg.checkpoint} takes {tuple(payload['obs_shape'])} and {payload['action_dim']}")
     pick = torch.arange(len(ds))
     if cfg.spindle_on:
-        pick = pick[ds.get_batch(pick)["action"][:, 0, I_SPINDLE] > 0]
+        pick = pick[ds.get_batch(pick)["action"][:, 0, LAYOUT.spindle] > 0]
     if not len(pick):
         raise ValueError("no demonstration window matches --stage / --spindle-on")
     g = torch.Generator().manual_seed(cfg.seed)

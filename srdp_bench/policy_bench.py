@@ -163,7 +163,7 @@ def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | Non
     from srdp_bench.diffusion.checkpoint import default_checkpoint_path, load_checkpoint
     from srdp_bench.tasks import TASK_ENV_IDS
     from srdp_bench.training import Run, get_trainer, task_state_layout
-    from srdp_bench.tasks.process_controller import ACTION_DIM
+    from srdp_bench.tasks.task_spec import ACTION_LAYOUT
 
     if steps < 1 or warmup < 0:
         raise ValueError("need steps >= 1 and warmup >= 0")
@@ -179,7 +179,7 @@ def measure_train_throughput(policy_name: str, task: str, checkpoint: Path | Non
         # the task's own sizes and signal names, so every method (ACP needs the force) trains on them
         obs_dim = max(stop for _, stop in task_state_layout(task).values())
         demo_path = write_synthetic_demos(Path(tmp.name) / "synthetic.h5", lengths=(300,) * 4, obs_dim=obs_dim,
-                                          action_dim=ACTION_DIM, env_id=TASK_ENV_IDS[task], pattern="smooth",
+                                          action_dim=ACTION_LAYOUT.dim, env_id=TASK_ENV_IDS[task], pattern="smooth",
                                           process_signals=PROCESS_SIGNALS)
     old_threads = torch.get_num_threads()
     try:
