@@ -45,15 +45,20 @@ class RoughnessLaw:
         return cls(p["C"], p["alpha"], p["beta"], p["gamma"], p["F_ref"], p["omega_ref"], p["v_ref"], p["ra_unit"])
 
     def ra_eq(self, F, omega, v, C=None, alpha=None, beta=None, gamma=None):
-        """Equilibrium roughness (um) for force F (N), speed omega (rpm), feed v (m/s); broadcasts."""
+        """Equilibrium roughness (um) for force F (N), speed omega (rpm), feed v (m/s); broadcasts.
+        Plain numbers in, a float out (in double precision, without tensors: the harness's monitor
+        calls this every step); otherwise tensors."""
         C = self.C if C is None else C
         alpha = self.alpha if alpha is None else alpha
         beta = self.beta if beta is None else beta
         gamma = self.gamma if gamma is None else gamma
         eps = 1e-6
-        Fn = torch.clamp(torch.as_tensor(F) / self.F_ref, min=eps)
-        wn = torch.clamp(torch.as_tensor(omega) / self.omega_ref, min=eps)
-        vn = torch.clamp(torch.as_tensor(v) / self.v_ref, min=eps)
+        if all(isinstance(x, (int, float)) for x in (F, omega, v)):
+            Fn, wn, vn = max(F / self.F_ref, eps), max(omega / self.omega_ref, eps), max(v / self.v_ref, eps)
+        else:
+            Fn = torch.clamp(torch.as_tensor(F) / self.F_ref, min=eps)
+            wn = torch.clamp(torch.as_tensor(omega) / self.omega_ref, min=eps)
+            vn = torch.clamp(torch.as_tensor(v) / self.v_ref, min=eps)
         return self.ra_unit * C * Fn**alpha * wn**beta * vn**gamma
 
     def feed_for(self, target_ra: float, F: float, omega: float, stage_factor: float = 1.0) -> float:

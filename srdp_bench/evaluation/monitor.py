@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
 
 from srdp_bench.tasks.task_config import PROCESS_KINDS
 
@@ -90,11 +89,10 @@ class ProcessMonitor:
         rec.setdefault("checked", set()).update(bad)
 
     def nominal_logerr(self, st, F: float, omega: float, v: float) -> float:
-        """log(Ra_eq / target) of the task's nominal law (``TaskSpec.law``, in float64) for command (F, omega, v)."""
+        """log(Ra_eq / target) of the task's nominal law (``TaskSpec.law``, in double precision) for command (F, omega, v)."""
         law = self.info.law
-        ra = law.ra_eq(*(torch.tensor(x, dtype=torch.float64) for x in (F, omega, v)),
-                       C=law.C * st.params.get("stage_factor", 1.0))
-        return math.log(float(ra) / st["target_ra"])
+        ra = law.ra_eq(float(F), float(omega), float(v), C=law.C * st.params.get("stage_factor", 1.0))
+        return math.log(ra / st["target_ra"])
 
     def to_row(self, workflow: list[int]) -> dict:
         out = {}
