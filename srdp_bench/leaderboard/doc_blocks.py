@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from .record import LeaderboardError
-from .render import _command, _commit, _hardware, _marks, _pct, _short, _sort_key, _tables_by_protocol_version, _version_key
-from .validate import superseded
+from .render import (_command, _commit, _hardware, _marks, _pct, _short, _sort_key, _tables_by_protocol_version, _version_key,
+                     task_groups)
 
 BEGIN_GENERATED = "<!-- BEGIN GENERATED: srdp-leaderboard render (do not edit) -->"
 END_GENERATED = "<!-- END GENERATED -->"
@@ -18,19 +18,9 @@ END_GENERATED = "<!-- END GENERATED -->"
 
 def _newest(records: list[dict]) -> list[tuple[str, str, str, list[dict], list[dict]]]:
     """Per task (sorted by name): ``(task, env_id, task_version, comparison records, ablation
-    records)`` on the task's newest task data version, superseded records left out."""
-    gone = superseded(records)
-    out = []
-    for t in sorted({t for r in records for t in r["tasks"]}):
-        live = [r for r in records if t in r["tasks"] and r["run_id"] not in gone.get(t, {})]
-        if not live:
-            continue
-        version = max({r["results"][t]["task_version"] for r in live}, key=_version_key)
-        recs = [r for r in live if r["results"][t]["task_version"] == version]
-        comp = [r for r in recs if r["protocol"]["kind"] == "comparison"]
-        abl = [r for r in recs if r["protocol"]["kind"] == "ablation"]
-        out.append((t, (comp or abl)[0]["results"][t]["env_id"], version, comp, abl))
-    return out
+    records)`` on the task's newest task data version, superseded records left out (:func:`.render.task_groups`)."""
+    return [(t, env, version, comp, abl) for t, groups in task_groups(records).items() if groups
+            for version, env, comp, abl in groups[:1]]
 
 
 def _newest_protocol(recs: list[dict]) -> tuple[str | None, list[dict]]:
