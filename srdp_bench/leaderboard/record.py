@@ -172,6 +172,19 @@ def _run_dirs(path: Path) -> list[Path]:
                            f"make one with `python -m srdp_bench.eval ... --out {path}`")
 
 
+def read_run_rows(d: Path) -> list[dict]:
+    """The rows of run directory ``d``, the newest row of each retried episode; unmerged shard files
+    or an unreadable ``episodes.jsonl`` are a :class:`LeaderboardError`."""
+    from srdp_bench.evaluation.rows import RowsFileError, dedupe, read_rows, shard_files
+
+    if shard_files(d):
+        raise LeaderboardError(f"{d}: unmerged shard files; run `python -m srdp_bench.eval merge --out {d}` first")
+    try:
+        return dedupe(read_rows(d / "episodes.jsonl"))[0]
+    except RowsFileError as exc:
+        raise LeaderboardError(str(exc)) from None
+
+
 def _load_manifest(d: Path) -> dict:
     try:
         return json.loads((d / "run.json").read_text())
@@ -220,17 +233,10 @@ def build_record(run_path: Path, *, run_id: str | None = None, command: str | No
                  allow_incomplete: bool = False, now: datetime | None = None,
                  supersedes: tuple[str, ...] = ()) -> tuple[dict, bytes]:
     """The record of the run in ``run_path`` (one task's run dir, or a ``--task all`` dir) and its rows text."""
-    from srdp_bench.evaluation.rows import RowsFileError, dedupe, read_rows, shard_files
-
     dirs = _run_dirs(Path(run_path))
     mans, rows = [], []
     for d in dirs:
-        if shard_files(d):
-            raise LeaderboardError(f"{d}: unmerged shard files; run `python -m srdp_bench.eval merge --out {d}` first")
-        try:
-            r = dedupe(read_rows(d / "episodes.jsonl"))[0]     # a retried episode: its newest row counts
-        except RowsFileError as exc:
-            raise LeaderboardError(str(exc)) from None
+        r = read_run_rows(d)
         if not r:
             raise LeaderboardError(f"{d}: no rows in episodes.jsonl")
         man = _load_manifest(d)

@@ -11,25 +11,18 @@ the run has an episode the record lacks, 2 for bad input.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-from .record import RUNS, LeaderboardError, _record_rows, _run_dirs, default_root
+from .record import RUNS, LeaderboardError, _record_rows, _run_dirs, default_root, read_run_rows
 
 #: row fields that may differ between two runs of the same episodes
 UNCOMPARED = frozenset({"wall_s", "checkpoint", "earlier_errors"})
 
 
 def run_rows(run_path: Path) -> list[dict]:
-    """The rows (newest row per episode) of every run directory in ``run_path``."""
-    from srdp_bench.evaluation.rows import RowsFileError, dedupe, read_rows
-
-    rows = []
-    for d in _run_dirs(Path(run_path)):
-        try:
-            rows += dedupe(read_rows(d / "episodes.jsonl"))[0]
-        except RowsFileError as exc:
-            raise LeaderboardError(str(exc)) from None
-    return rows
+    """The rows (newest row per episode) of every run directory in ``run_path`` (as ``add`` reads them)."""
+    return [r for d in _run_dirs(Path(run_path)) for r in read_run_rows(d)]
 
 
 def record_rows(run_id: str, root: Path | None = None) -> list[dict]:
@@ -39,8 +32,6 @@ def record_rows(run_id: str, root: Path | None = None) -> list[dict]:
     if not path.is_file():
         raise LeaderboardError(f"no record {run_id!r} in {runs} (the run ids are the file names there, "
                                "and the last column of leaderboard/README.md's Runs table)")
-    import json
-
     rows = _record_rows(runs, json.loads(path.read_text()))
     if rows is None:
         raise LeaderboardError(f"{path}: its rows file is missing or unreadable")
