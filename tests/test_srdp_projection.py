@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from srdp_bench.process_model import CalibratedLaw, ProcessModel
+from srdp_bench.srdp.constraint_config import RATE_MARGIN
 from srdp_bench.srdp.constraints import (ActionLayout, ChunkParams, ChunkProjector, ConstraintConfig,
                                          exact_violation, project_actions, project_box_strip, project_chunk)
 from srdp_bench.tasks.task_config import load_task_config
@@ -28,7 +29,9 @@ PROPS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCh
 
 @pytest.fixture(scope="module")
 def projectors():
-    return {H: ChunkProjector(ConstraintConfig(horizon=H)) for H in (1, 2, 16)}
+    out = {H: ChunkProjector(ConstraintConfig(horizon=H)) for H in (1, 2, 16)}
+    out["2-converged"] = ChunkProjector(ConstraintConfig(horizon=2, sqp_tol=1e-12, max_sqp_iters=50))
+    return out
 
 
 @st.composite
@@ -90,14 +93,32 @@ def test_projecting_twice_changes_nothing(projectors, data):
     np.testing.assert_allclose(np.log(v2), np.log(v1), atol=1e-6)
 
 
-def _grid_feasible(A, Bv, p, prev_a=None, prev_b=None):
-    """Exact feasibility of grid points (log F, log v) for one step; optional previous step."""
+# The projector meets the rate and link limits with a margin of RATE_MARGIN x qp_eps log units (so
+# that a solver's residual stays inside them; see _QP), so a QP answer is minimal over Omega with its
+# rate and link rows tightened by that margin, and a grid point inside the margin's sliver of the
+# exact Omega can be closer by ~1e-6. The brute-force searches therefore search that tightened set,
+# which contains the closed-form answers too (they are optimal over a relaxation and feasible).
+MARGIN = RATE_MARGIN * ConstraintConfig().qp_eps
+
+
+def _link_window(x_prev: float, d: float) -> tuple[float, float]:
+    """The tightened log bounds of the first step against the last executed value x_prev (see _QP.base)."""
+    hi = math.log(x_prev + d) - MARGIN
+    lo = math.log(x_prev - d) + MARGIN if x_prev > d else -math.inf
+    return lo, hi
+
+
+def _within_rate(x_prev, x, d):
+    """|e^x - e^x_prev| <= d, tightened by the margin: x <= log(e^x_prev + d) - m and back (log units)."""
+    return (x <= np.log(np.exp(x_prev) + d) - MARGIN) & (x_prev <= np.log(np.exp(x) + d) - MARGIN)
+
+
+def _grid_feasible(A, Bv, p):
+    """Feasibility of grid points (log F, log v) for the first step, in the tightened Omega."""
     ok = np.abs(p.alpha * A + p.gamma * Bv - p.b) <= p.tol
-    Fp = math.exp(prev_a) if prev_a is not None else p.F_prev
-    vp = math.exp(prev_b) if prev_b is not None else p.v_prev
-    if math.isfinite(Fp):
-        ok &= np.abs(np.exp(A) - Fp) <= p.dF
-        ok &= np.abs(np.exp(Bv) - vp) <= p.dv
+    if p.linked:
+        (lo_a, hi_a), (lo_b, hi_b) = _link_window(p.F_prev, p.dF), _link_window(p.v_prev, p.dv)
+        ok &= (A >= lo_a) & (A <= hi_a) & (Bv >= lo_b) & (Bv <= hi_b)
     return ok
 
 
@@ -105,7 +126,36 @@ def _grid_feasible(A, Bv, p, prev_a=None, prev_b=None):
 @given(data=st.data())
 def test_minimal_change_against_brute_force_h1(projectors, data):
     p, F0, v0, _ = data.draw(feasible_case(1))
-    F, v, infeasible, _, _ = projectors[1].project_one(F0, v0, p)
+    _check_minimal_h1(projectors[1], p, F0, v0)
+
+
+def test_minimal_change_at_a_binding_link(projectors):
+    """A draw that once failed against the exact Omega: the link's upper bound binds, and a grid
+    point inside the margin's sliver was 8.6e-7 closer. The answer sits the margin inside the bound."""
+    p = ChunkParams(alpha=-0.25, gamma=0.25, b=-1.5, tol=0.125, F_min=2.0, F_max=7.263501239689466,
+                    v_min=0.0078125, v_max=0.0234375, dF=0.3, dv=0.015625,
+                    F_prev=4.486773775562989, v_prev=0.011108996538242306)
+    F0, v0 = np.array([5.08212876]), np.array([0.00973425])
+    F = _check_minimal_h1(projectors[1], p, F0, v0)
+    assert math.log(p.F_prev + p.dF) - math.log(F[0]) == pytest.approx(MARGIN, rel=1e-6)
+
+
+def test_closed_form_within_feas_tol_of_the_link_is_the_answer(projectors):
+    """A draw whose closed-form projection (no rate rows) lands 9e-6 of dF past the link: within
+    feas_tol it is accepted as it is (no QP), feasible and minimal."""
+    p = ChunkParams(alpha=-0.06717754667798133, gamma=0.275390625, b=-1.2584611621467912, tol=0.06,
+                    F_min=2.0, F_max=12.0, v_min=0.0078125, v_max=0.0234375, dF=4.0, dv=0.015625,
+                    F_prev=10.335472397303887, v_prev=0.01831563888873418)
+    F0, v0 = np.array([6.26463687]), np.array([0.02116417])
+    F = _check_minimal_h1(projectors[1], p, F0, v0)
+    _, _, infeasible, viol, n_qp = projectors[1].project_one(F0, v0, p)
+    assert n_qp == 0 and not infeasible and 0.0 < viol <= FEAS
+    assert p.F_prev - float(F[0]) > p.dF
+
+
+def _check_minimal_h1(projector, p, F0, v0):
+    """The H = 1 projection is feasible and no grid point of the tightened Omega is closer; returns F."""
+    F, v, infeasible, _, _ = projector.project_one(F0, v0, p)
     assert not infeasible
     n = 301
     A, Bv = np.meshgrid(np.linspace(math.log(p.F_min), math.log(p.F_max), n),
@@ -117,24 +167,33 @@ def test_minimal_change_against_brute_force_h1(projectors, data):
     if ok.any():
         best = float(d[ok].min())
         assert ours <= best + 1e-7          # no feasible grid point is closer
-        # and ours is no closer than Omega allows: it is itself feasible (exactly, to round-off).
+        # and ours is no closer than Omega allows: it is itself feasible (the strip and bands to
+        # round-off; the link to feas_tol, within which the closed form is accepted without a QP).
         # A grid-resolution bound cannot say this: where the strip meets the rate window at a sharp
         # angle, the nearest grid point inside is many grid steps from the corner optimum.
         a, b = math.log(float(F[0])), math.log(float(v[0]))
         assert abs(p.alpha * a + p.gamma * b - p.b) <= p.tol + 1e-9
         if p.linked:
-            assert abs(float(F[0]) - p.F_prev) <= p.dF * (1 + 1e-9)
-            assert abs(float(v[0]) - p.v_prev) <= p.dv * (1 + 1e-9)
+            assert abs(float(F[0]) - p.F_prev) <= p.dF * (1 + FEAS)
+            assert abs(float(v[0]) - p.v_prev) <= p.dv * (1 + FEAS)
         assert p.F_min * (1 - 1e-9) <= float(F[0]) <= p.F_max * (1 + 1e-9)
         assert p.v_min * (1 - 1e-9) <= float(v[0]) <= p.v_max * (1 + 1e-9)
+    return F
 
 
 @settings(max_examples=15, deadline=None)
 @given(data=st.data())
 def test_minimal_change_against_brute_force_h2(projectors, data):
+    """The QP sequence run to convergence beats every grid point; the default stops within its
+    documented tolerance of it (re-linearising gains less than sqp_tol of the objective: a draw with
+    an objective of 12.2 stopped 4.4e-5 above the converged point, which a grid point undercut)."""
     p, F0, v0, _ = data.draw(feasible_case(2, coarse=True))
-    F, v, infeasible, _, _ = projectors[2].project_one(F0, v0, p)
+    F, v, infeasible, _, _ = projectors["2-converged"].project_one(F0, v0, p)
     assert not infeasible
+    F_d, v_d, infeasible_d, _, _ = projectors[2].project_one(F0, v0, p)
+    assert not infeasible_d
+    ours, default = _obj(F, v, F0, v0), _obj(F_d, v_d, F0, v0)
+    assert default <= ours * (1 + 10 * projectors[2].cfg.sqp_tol) + 1e-9
     n = 41
     ga = np.linspace(math.log(p.F_min), math.log(p.F_max), n)
     gb = np.linspace(math.log(p.v_min), math.log(p.v_max), n)
@@ -146,11 +205,23 @@ def test_minimal_change_against_brute_force_h2(projectors, data):
     i1, i2 = np.flatnonzero(ok1), np.flatnonzero(strip2)
     assert len(i1) and len(i2), "the grid is too coarse to test this case"
     a1, b1, a2, b2 = A1.ravel()[i1], B1.ravel()[i1], A1.ravel()[i2], B1.ravel()[i2]
-    rate = (np.abs(np.exp(a2)[None, :] - np.exp(a1)[:, None]) <= p.dF) & \
-           (np.abs(np.exp(b2)[None, :] - np.exp(b1)[:, None]) <= p.dv)
+    rate = _within_rate(a1[:, None], a2[None, :], p.dF) & _within_rate(b1[:, None], b2[None, :], p.dv)
     total = d1.ravel()[i1][:, None] + d2.ravel()[i2][None, :]
     assert rate.any(), "the grid is too coarse to test this case"
-    assert _obj(F, v, F0, v0) <= float(total[rate].min()) + 1e-7
+    assert ours <= float(total[rate].min()) + 1e-7
+
+
+def test_default_sequence_stops_within_its_tolerance_on_a_near_tie(projectors):
+    """The H = 2 draw where one QP stopped 4.4e-5 (3.6e-6 relative) above the converged sequence,
+    and a grid point fell between the two."""
+    p = ChunkParams(alpha=-0.25, gamma=0.25, b=-1.1171875, tol=0.125, F_min=2.0, F_max=4.0,
+                    v_min=0.013671875, v_max=0.03209686279296875, dF=2.0, dv=0.013671875)
+    F0, v0 = np.array([0.2518704, 0.39384392]), np.array([0.32077719, 0.01758645])
+    Fd, vd, inf_d, _, n_d = projectors[2].project_one(F0, v0, p)
+    Fc, vc, inf_c, _, n_c = projectors["2-converged"].project_one(F0, v0, p)
+    default, converged = _obj(Fd, vd, F0, v0), _obj(Fc, vc, F0, v0)
+    assert not inf_d and not inf_c and n_d < n_c
+    assert converged < default <= converged * (1 + 10 * projectors[2].cfg.sqp_tol)
 
 
 def _corner_case(H, linked: bool):

@@ -24,7 +24,7 @@ class ChunkProjector:
 
     Per chunk: (1) the closed-form projection onto the bands and the roughness strip (the problem
     without its rate rows, separable per step: :func:`project_box_strip`); if it meets the exact
-    rate limits it is the answer: it is optimal for a relaxation and feasible. (2) Otherwise a
+    rate limits (to ``feas_tol``) it is the answer: it is optimal for a relaxation and feasible. (2) Otherwise a
     convex-concave sequence of QPs: the rate rows are linearised from the inside around the last
     iterate (see :class:`_QP`), so every QP solution satisfies the exact rate limits and the
     objective never increases; it stops when re-linearising can gain less than ``sqp_tol`` of the
