@@ -256,12 +256,11 @@ def test_empty_omega_nearest_point_h1_brute_force(projectors, F0, v0, F_prev, v_
     assert infeasible
     assert p.F_min - 1e-9 <= F[0] <= p.F_max + 1e-9 and p.v_min - 1e-9 <= v[0] <= p.v_max + 1e-9
 
-    def penalised(a, b):
+    def penalised(a, b):     # the link rows as the projector states them: tightened by the margin
         s = np.maximum(np.abs(p.alpha * a + p.gamma * b - p.b) - p.tol, 0.0)
         for x, x0, d in ((a, F_prev, p.dF), (b, v_prev, p.dv)):
-            s = s + np.maximum(x - math.log(x0 + d), 0.0)
-            if x0 > d:
-                s = s + np.maximum(math.log(x0 - d) - x, 0.0)
+            lo, hi = _link_window(x0, d)
+            s = s + np.maximum(x - hi, 0.0) + np.maximum(lo - x, 0.0)
         return w * s + (a - math.log(F0)) ** 2 + (b - math.log(v0)) ** 2
 
     n = 401
@@ -270,6 +269,13 @@ def test_empty_omega_nearest_point_h1_brute_force(projectors, F0, v0, F_prev, v_
     best = float(penalised(A, Bv).min())
     ours = float(penalised(np.log(F[0]), np.log(v[0])))
     assert ours <= best + 1e-6 * max(1.0, best)
+
+
+def test_empty_omega_nearest_point_where_a_band_edge_meets_the_link(projectors):
+    """A draw where v_max = v_prev + dv: the answer sits the margin inside v_max (0.0599994), which
+    the exact link's objective scored 3.3e-4 above the grid's v_max."""
+    test_empty_omega_nearest_point_h1_brute_force.hypothesis.inner_test(
+        projectors, F0=2.0, v0=0.0625, F_prev=0.0, v_prev=0.04, shift=1.0)
 
 
 def test_stage_entry_from_zero_force_is_flagged_and_ramps(projectors):
