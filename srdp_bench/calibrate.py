@@ -48,6 +48,7 @@ import os
 import platform
 import sys
 import time
+import tomllib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -62,20 +63,29 @@ from srdp_bench.calibration_passes import PassRecord, fit_records, judge, run_pa
 from srdp_bench.law_fit import LawFit, dose, format_fit  # noqa: E402
 from srdp_bench.process_model import CALIBRATION_FORMAT, CalibratedLaw, calibration_path  # noqa: E402
 
-# Seeds used elsewhere: the evaluation protocol (5001-5024), demonstrations (20001-23018) and the
-# tests' small seeds. Calibration episodes must not reuse them.
+# Seeds used elsewhere: demonstrations, dev seeds (9001 and up), the README's GIF seeds (5001-5024)
+# and the tests' small seeds (all below 10 000), and the protocol file's seeds (20001-23018).
+# Calibration episodes must not reuse them.
 RESERVED_SEEDS = ((0, 9999), (20001, 23018))
-# Per-task default grid (N, rpm, m/s) and Preston-dose threshold (N rpm s / m). Feeds stay above the
-# speed at which the expert's path (its loops over the region) overruns the stage time limit.
-# The thresholds come from pilots over wide grids (docs/srdp-constraints.md): below them the final Ra
-# still remembers the initial surface. The inner task's is higher: on its boss the outer measurement
-# points are swept by one raster line, the coating's hole bands by two loops of the path.
-DEFAULT_GRIDS = {
-    "coating": dict(forces=(8.0, 14.0, 24.0), rpms=(2000.0, 3000.0, 4500.0), feeds=(0.016, 0.024, 0.036),
-                    min_dose=8.0e5),
-    "inner": dict(forces=(8.0, 14.0, 24.0), rpms=(3000.0, 4200.0, 5600.0), feeds=(0.012, 0.02, 0.032),
-                  min_dose=1.2e6),
-}
+GRIDS_FILE = Path(__file__).parent / "data" / "calibration_grids.toml"
+GRID_KEYS = ("forces", "rpms", "feeds", "min_dose")
+
+
+def load_grids(path: Path = GRIDS_FILE) -> dict[str, dict]:
+    """Per-task default grids (forces N, rpms, feeds m/s, min_dose N rpm s / m) from ``path``; a
+    file that is missing, malformed or lacks a key is a ValueError naming it."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the calibration grids: {e}") from None
+    for task, grid in data.items():
+        missing = [k for k in GRID_KEYS if k not in grid] if isinstance(grid, dict) else list(GRID_KEYS)
+        if missing:
+            raise ValueError(f"{path}: [{task}] lacks {', '.join(missing)}")
+    return data
+
+
+DEFAULT_GRIDS = load_grids()
 TASKS = tuple(DEFAULT_GRIDS)
 
 
@@ -90,7 +100,7 @@ class CalibrateConfig:
     task: Literal["coating", "inner"] = "coating"
     """Task to calibrate."""
     forces: tuple[float, ...] | None = None
-    """Commanded normal forces (N); default: the task's grid (see DEFAULT_GRIDS)."""
+    """Commanded normal forces (N); default: the task's grid (srdp_bench/data/calibration_grids.toml)."""
     rpms: tuple[float, ...] | None = None
     """Commanded spindle speeds (rpm); default: the task's grid."""
     feeds: tuple[float, ...] | None = None

@@ -95,6 +95,23 @@ def test_config_defaults_validation_and_seed_ranges():
         cal.CalibrateConfig(check=True, refit=True)
 
 
+def test_default_grids_are_the_data_files_and_those_of_the_shipped_calibrations(tmp_path):
+    """The defaults come from srdp_bench/data/calibration_grids.toml; the shipped calibration files
+    were run on them (their recorded grid and dose threshold); a bad grids file is named."""
+    for task in cal.TASKS:
+        cfg = cal.CalibrateConfig(task=task)
+        shipped = json.loads(calibration_path(task).read_text())
+        assert [cfg.forces, cfg.rpms, cfg.feeds] == [tuple(shipped["grid"][k]) for k in ("forces", "rpms", "feeds")]
+        assert cfg.min_dose == shipped["exclusion"]["min_dose"] == cal.DEFAULT_GRIDS[task]["min_dose"]
+    bad = tmp_path / "grids.toml"
+    bad.write_text("[coating]\nforces = [8.0]\n")
+    with pytest.raises(ValueError, match=r"grids.toml: \[coating\] lacks rpms, feeds, min_dose"):
+        cal.load_grids(bad)
+    bad.write_text("[coating\n")
+    with pytest.raises(ValueError, match="grids.toml: cannot read"):
+        cal.load_grids(bad)
+
+
 def test_cli_rejects_bad_options_without_running():
     assert cal.main(["--task", "coating", "--seed", "5001"]) == 2
     assert cal.main(["--task", "nope"]) == 2
