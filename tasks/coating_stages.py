@@ -62,16 +62,17 @@ class CleanStage(StageKind):
     """Vacuum cleaning: complete (and successful) once polishing made dust and at most
     ``residual_dust`` of it is left on the regions."""
 
-    def _clean(self) -> torch.Tensor:
-        env = self.env
-        return (env.dust_made() > 0) & (env.dust_fraction() <= self.st["residual_dust"])
+    def _clean(self, fraction: torch.Tensor) -> torch.Tensor:
+        """(N,) polishing made dust and at most ``residual_dust`` of it is left (``fraction``: (N,))."""
+        return (self.env.dust_made() > 0) & (fraction <= self.st["residual_dust"])
 
     def completion(self, mine, dt):
-        return self._clean()
+        return self._clean(self.env.dust_fraction())
 
     def evaluate(self):
-        success = self._clean()
-        return success, {"dust_left": ~success}, {"dust_fraction": self.env.dust_fraction()}
+        fraction = self.env.dust_fraction()
+        success = self._clean(fraction)
+        return success, {"dust_left": ~success}, {"dust_fraction": fraction}
 
     def enter(self):
         """The spindle arm retracted, the vacuum held in the closed gripper ``ENTRY_CLEAN_HEIGHT``
