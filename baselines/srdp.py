@@ -24,6 +24,10 @@ chunk the stage is ``argmax p_t`` (an index into the task's full stage table); f
 * sampler hooks: ``guide`` = :func:`~srdp_bench.srdp.constraints.guidance_step` for k > k_c and
   ``project`` = :func:`~srdp_bench.srdp.constraints.project_actions` onto that stage's Omega for
   k <= k_c, on the encoded action's F, v columns (``codec.encoded_index``);
+* both cover only the chunk's steps in the env's process mode (``process_steps``: spindle on and a
+  pressing force, read off each denoising step's clean-sample prediction): a step that approaches,
+  lifts or moves between passes commands no force, and the bands would turn it into a 4 N press.
+  Each run of covered steps is projected as a chunk of its own;
 * the rate limits link to the last executed (F, v) only when that command lies inside the stage's
   force and feed bands (otherwise, e.g. just after entering the stage, the chunk is unlinked);
 * the spindle speed omega of every action of the chunk is set to the stage's preset.
@@ -62,6 +66,7 @@ from srdp_bench.srdp.constraints import (ActionLayout, ChunkProjector, Constrain
                                          ProjectionPlan, ProjectionResult, guidance_step, project_actions)
 from srdp_bench.srdp.stage_model import (StageEmbedding, StageFilter, StageInference, ordered_transition,
                                          transition_loss, transition_matrix)
+from srdp_bench.tasks.task_spec import ACTION_LAYOUT as TASK_ACTION
 from srdp_bench.training import MethodTrainer, TrainConfig, register_method
 
 NAME = "srdp"
@@ -200,6 +205,10 @@ class SRDPPolicy(DiffusionPolicy):
         c = self.codec
         self.layout = ActionLayout(force=c.encoded_index(ENV_LAYOUT.force), feed=c.encoded_index(ENV_LAYOUT.feed),
                                    omega=c.encoded_index(ENV_LAYOUT.omega))
+        # the env's process mode (spindle on and a pressing force), in the encoded chunk's columns
+        self._spindle_col = c.encoded_index(TASK_ACTION.spindle)
+        off_on = c.binary.get(TASK_ACTION.spindle)
+        self._spindle_on = (lambda s: s >= 0.5 * (off_on[0] + off_on[1])) if off_on and off_on[1] > 0 else (lambda s: s > 0)
         self.stage_obs = ObsHistory(model.stage_history)
         T = model.transition.to(self.device)
         ordered = bool(self.method_config.get("ordered_stages", True))
@@ -262,6 +271,14 @@ class SRDPPolicy(DiffusionPolicy):
         record = self._last_projection_record
         return None if record is None else record.result()
 
+    def process_steps(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, T) bool: the steps of a normalised chunk x (B, T, A) that run in the env's process mode,
+        as the task publishes it (spindle on and F >= ``process_min_force``; the steps the harness
+        monitors). The constraints cover only these: an approach, a lift or a move between passes
+        commands no pressing force, and the bands must not turn it into one."""
+        a = self.normalizers["action"].unnormalize(x)
+        return self._spindle_on(a[..., self._spindle_col]) & (a[..., self.layout.force] >= TASK_ACTION.process_min_force)
+
     def current_posterior(self, obs_n: torch.Tensor) -> torch.Tensor:
         """The filtered posterior; without one (``predict_chunk`` called directly) g_phi on the given history."""
         post = self.filter.posterior
@@ -303,7 +320,8 @@ class SRDPPolicy(DiffusionPolicy):
 
             def guide(k, x, x0):
                 t0 = time.perf_counter()
-                out = guidance_step(x, norm, stage, table, cc, prev, layout, with_info=False, plan=plan)[0]
+                out = guidance_step(x, norm, stage, table, cc, prev, layout, with_info=False, plan=plan,
+                                    active=self.process_steps(x0))[0]
                 timing["guidance_s"] += time.perf_counter() - t0
                 timing["guidance_calls"] += 1
                 return out
@@ -313,7 +331,8 @@ class SRDPPolicy(DiffusionPolicy):
                 last = k == 0                     # the executed output: keep what its diagnostics need
                 out, record = project_actions(x, norm, stage, table, self.projector, prev, layout,
                                               relaxed_only=not cc.full_projection(k), plan=projection_plan,
-                                              diagnostics="record" if last else "none")
+                                              diagnostics="record" if last else "none",
+                                              active=self.process_steps(x0))
                 timing["projection_s"] += time.perf_counter() - t0
                 timing["projection_calls"] += 1
                 if last:

@@ -204,8 +204,9 @@ def test_guidance_with_the_diffusion_core_normaliser(table):
 
 
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 10_000), linked=st.booleans(), terms=st.sampled_from(["both", "rough", "feas"]))
-def test_closed_form_gradients_equal_autograd_through_the_energies(table, seed, linked, terms):
+@given(seed=st.integers(0, 10_000), linked=st.booleans(), terms=st.sampled_from(["both", "rough", "feas"]),
+       masked=st.booleans())
+def test_closed_form_gradients_equal_autograd_through_the_energies(table, seed, linked, terms, masked):
     cfg = ConstraintConfig(gamma_R=0.3, gamma_P=0.1, use_roughness=terms != "feas", use_feasibility=terms != "rough",
                            weights=tuple(1.0 + 0.1 * i for i in range(16)))
     norm = Affine()
@@ -216,13 +217,36 @@ def test_closed_form_gradients_equal_autograd_through_the_energies(table, seed, 
                         0.01 + 0.05 * torch.rand(6, generator=g, dtype=torch.float64)], -1)
     if not linked:
         prev[::2] = float("nan")                          # some chunks unlinked
+    active = (torch.rand(6, 16, generator=g) < 0.7) if masked else None   # the steps the constraints cover
     F, v = (t.detach().requires_grad_(True) for t in _fv(norm, x))
-    en = constraint_energies(F, v, idx, table, cfg, prev)
+    en = constraint_energies(F, v, idx, table, cfg, prev, active)
     total = cfg.gamma_R * en.E_R.sum() * cfg.use_roughness + cfg.gamma_P * en.E_P.sum() * cfg.use_feasibility
     want_F, want_v = torch.autograd.grad(total, (F, v), allow_unused=True)
     plan = GuidancePlan(idx, table, cfg, *F.shape, prev)
-    g = plan.gradients(np.stack([F.detach().numpy(), v.detach().numpy()], 1))
+    g = plan.gradients(np.stack([F.detach().numpy(), v.detach().numpy()], 1), None if active is None else active.numpy())
     got_F, got_v = torch.as_tensor(g[:, 0]), torch.as_tensor(g[:, 1])
     torch.testing.assert_close(got_F, want_F if want_F is not None else torch.zeros_like(got_F))
     torch.testing.assert_close(got_v, want_v if want_v is not None else torch.zeros_like(got_v))
     assert float(got_F[0].abs().max()) == 0.0 and float(got_F[5].abs().max()) == 0.0   # non-process rows
+
+
+def test_guidance_leaves_uncovered_steps_alone(table):
+    """Steps outside the ``active`` mask (SRDP: not in the env's process mode) keep their values and
+    add no energy; a rate term needs both of its steps covered."""
+    cfg = ConstraintConfig(gamma_R=0.3, gamma_P=0.1)
+    norm = Affine()
+    x = _sample(7, B=2, lo=-1.2, hi=1.2)
+    idx = torch.tensor([1, 2])
+    prev = torch.tensor([[10.0, 0.03], [10.0, 0.03]], dtype=torch.float64)
+    active = torch.ones(2, 16, dtype=torch.bool)
+    active[0, 4:9] = False
+    active[1] = False
+    out, info = guidance_step(x, norm, idx, table, cfg, prev, active=active)
+    assert torch.equal(out[0, 4:9], x[0, 4:9]) and torch.equal(out[1], x[1])
+    assert not torch.equal(out[0, :4], x[0, :4])
+    assert float(info.energies.E_R[1]) == float(info.energies.E_P[1]) == 0.0
+    F, v = _fv(norm, x)
+    alone = constraint_energies(F[:1, 9:], v[:1, 9:], idx[:1], table, cfg)   # the run after the gap: no link
+    head = constraint_energies(F[:1, :4], v[:1, :4], idx[:1], table, cfg, prev[:1])
+    torch.testing.assert_close(info.energies.E_P[:1], alone.E_P + head.E_P)
+    torch.testing.assert_close(info.energies.E_R[:1], alone.E_R + head.E_R)

@@ -10,7 +10,9 @@ import torch
 from _tiny_training import tiny_config, tiny_run
 from srdp_bench.dataset import write_synthetic_demos
 from srdp_bench.diffusion.checkpoint import save_checkpoint
+from srdp_bench.diffusion.normalizer import MinMaxNormalizer
 from srdp_bench.policies import available_policies, make_policy
+from srdp_bench.tasks.task_spec import ACTION_LAYOUT as TASK_ACTION
 from srdp_bench.srdp.stage_model import (StageFilter, filter_step, ordered_transition, transition_loss,
                                          transition_matrix)
 
@@ -177,8 +179,9 @@ def _in_omega(policy, F, v, stage, prev):
         Fs, vs = F, v
         if prev is not None and math.isfinite(float(prev[0])):
             Fs, vs = torch.cat([prev[:1].to(F), F]), torch.cat([prev[1:].to(v), v])
-        viol.append(float(((Fs.diff().abs() - float(tab.dF[s])) / float(tab.dF[s])).max()))
-        viol.append(float(((vs.diff().abs() - float(tab.dv[s])) / float(tab.dv[s])).max()))
+        if Fs.numel() > 1:                              # a lone unlinked step has no rate term
+            viol.append(float(((Fs.diff().abs() - float(tab.dF[s])) / float(tab.dF[s])).max()))
+            viol.append(float(((vs.diff().abs() - float(tab.dv[s])) / float(tab.dv[s])).max()))
     return max(viol)
 
 
@@ -201,12 +204,57 @@ def test_projected_chunks_lie_in_the_feasible_set(trained, variant):
     He = pol.constraints.projection_horizon          # the executed steps (receding horizon)
     assert He == pol.cfg.action_horizon < chunk.shape[1]
     F, v = chunk[:, :He, 14], chunk[:, :He, 13]
+    # the constraints cover the steps in the env's process mode (spindle on, F >= 0.5 N), each run of them
+    covered = (chunk[:, :He, TASK_ACTION.spindle] > 0) & (F >= TASK_ACTION.process_min_force)
+    assert covered.any()
+    checked = 0
     for i in range(B):
-        if not bool(res.infeasible[i]):
-            assert _in_omega(pol, F[i].double(), v[i].double(), stage[i], prev[i]) <= 2e-3, (variant, i)
-    assert (~res.infeasible).any()
+        if bool(res.infeasible[i]):
+            continue
+        t = 0
+        while t < He:
+            if not covered[i, t]:
+                t += 1
+                continue
+            end = t
+            while end < He and covered[i, end]:
+                end += 1
+            link = prev[i] if t == 0 else torch.full((2,), float("nan"))
+            assert _in_omega(pol, F[i, t:end].double(), v[i, t:end].double(), stage[i], link) <= 2e-3, (variant, i, t)
+            checked, t = checked + 1, end
+    assert checked > 0
     # the stage preset spindle speed
     assert torch.allclose(chunk[..., 12], torch.full_like(chunk[..., 12], 2000.0))
+
+
+def test_steps_outside_the_process_mode_are_not_constrained(trained):
+    """A sampled step that commands no pressing force (an approach, a lift) or runs with the spindle
+    off stays as sampled: the bands must not turn it into a 4 N press."""
+    run, _ = trained
+    pol = SRDPPolicy.from_payload(run.payload("export"), None, task="coating")
+    fitted = pol.normalizers["action"]     # the tiny demos never command F = 0: the same map, unclamped
+    norm = pol.normalizers["action"] = MinMaxNormalizer(fitted.low, fitted.high, fitted.eps)
+    lay = pol.layout
+    spindle = pol.codec.encoded_index(TASK_ACTION.spindle)
+    a = torch.zeros(1, 16, pol.codec.encoded_dim)
+    a[..., lay.force], a[..., lay.feed], a[..., spindle] = 12.0, 0.03, 1.0
+    a[0, 2:4, lay.force] = 0.0                        # no pressing force
+    a[0, 4:6, spindle] = -1.0                         # spindle off
+    x_fixed = norm.normalize(a)
+    assert pol.process_steps(x_fixed).tolist()[0] == [True, True, False, False, False, False] + [True] * 10
+
+    def sample(obs, e, *, noise=None, generator=None, guide=None, project=None, k_c=-1):
+        x = x_fixed.clone()                            # the sampler's hooks on a fixed chunk
+        for k in (20, 0):
+            x = guide(k, x, x) if k > k_c else project(k, x, x)
+        return x
+
+    pol.model.sample = sample
+    pol.filter.posterior = torch.nn.functional.one_hot(torch.tensor([1]), 5).float()
+    out = pol.sample_chunk(pol.normalizers["obs"].normalize(_obs_hist(run, 1)))
+    assert torch.equal(out[0, 2:6], x_fixed[0, 2:6])            # exactly as sampled
+    assert float(norm.unnormalize(out)[0, 2:4, lay.force].max()) < TASK_ACTION.process_min_force
+    assert pol.last_projection is not None and not torch.equal(out[0, :2], x_fixed[0, :2])   # the others were guided
 
 
 def test_non_process_stage_is_left_alone(trained):

@@ -491,6 +491,44 @@ def test_projected_steps_cover_the_leading_steps_only(coating_table):
     assert int(head.iterations.sum()) > 0 and not head.infeasible.any()
 
 
+def test_only_covered_steps_are_projected_each_run_as_a_chunk_of_its_own(coating_table):
+    """An ``active`` mask (SRDP: the steps in the env's process mode): uncovered steps come back
+    exactly as given, each run of covered steps is projected as a chunk of the run's length would
+    be, and only the run that starts at the first step keeps the link to the last executed step."""
+    class Affine:
+        low = torch.zeros(18, dtype=torch.float64)
+        high = torch.ones(18, dtype=torch.float64)
+        high[14], high[13] = 40.0, 0.08
+
+        def unnormalize(self, y):
+            return (y + 1) * 0.5 * (self.high - self.low) + self.low
+
+    norm, lay = Affine(), ActionLayout()
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(3, 16, 18, generator=g, dtype=torch.float64) * 2 - 1
+    x[0, 3:5, lay.force] = -1.0                       # two steps that command no force (an approach, a lift)
+    stage = torch.tensor([1, 2, 1])
+    prev = torch.tensor([[10.0, 0.03], [10.0, 0.03], [12.0, 0.03]], dtype=torch.float64)
+    active = torch.ones(3, 16, dtype=torch.bool)
+    active[0, 3:5] = False                            # runs 0-2 (linked) and 5-7 (unlinked) of the 8 projected
+    active[1, :8] = False                             # nothing covered: left as sampled
+    proj = ChunkProjector(ConstraintConfig(horizon=16, projected_steps=8))
+    out, res = project_actions(x, norm, stage, coating_table, proj, prev, active=active)
+    assert torch.equal(out[0, 3:5], x[0, 3:5]) and torch.equal(out[1], x[1]) and torch.equal(out[:, 8:], x[:, 8:])
+    phys = norm.unnormalize(x)
+    F, v = phys[..., lay.force], phys[..., lay.feed]
+    nan = torch.full((1, 2), float("nan"), dtype=torch.float64)
+    for (lo, hi), link in (((0, 3), prev[:1]), ((5, 8), nan)):
+        alone = ChunkProjector(ConstraintConfig(horizon=hi - lo))(F[:1, lo:hi], v[:1, lo:hi], stage[:1], coating_table, link)
+        torch.testing.assert_close(res.F[0, lo:hi], alone.F[0], rtol=1e-9, atol=0)
+        torch.testing.assert_close(res.v[0, lo:hi], alone.v[0], rtol=1e-9, atol=0)
+        assert not torch.equal(alone.F[0], F[0, lo:hi])     # the runs did need projecting
+    # every step covered: the same as no mask
+    full, _ = project_actions(x, norm, stage, coating_table, proj, prev, active=torch.ones(3, 16, dtype=torch.bool))
+    assert torch.equal(full, project_actions(x, norm, stage, coating_table, proj, prev)[0])
+    assert torch.equal(full[2], out[2])
+
+
 def test_sequence_stops_within_tolerance_of_a_converged_run():
     """The sequence stops once the first-order gain of re-linearising is below sqp_tol x objective;
     the result stays within a few sqp_tol of a run iterated to convergence (sqp_tol 1e-12, 50 QPs)."""

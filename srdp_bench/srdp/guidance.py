@@ -37,22 +37,39 @@ def predicted_log_ra(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, 
             + table.gamma * torch.log(v.clamp(min=LOG_FLOOR) / table.v_ref))
 
 
+def step_masks(active, B: int, H: int, linked) -> tuple[np.ndarray, np.ndarray]:
+    """The per-step masks of the energies, as float64 (B, H) arrays: ``on`` (the steps the constraints
+    cover: ``active``, all when None) and ``pair`` (the rate terms: step t and the step before it are
+    both covered; t = 1 pairs with the last executed step, so it needs ``linked`` (B,) too)."""
+    on = np.ones((B, H)) if active is None else np.asarray(active, dtype=np.float64).reshape(B, H)
+    pair = on.copy()
+    pair[:, 1:] *= on[:, :-1]
+    pair[:, 0] *= np.asarray(linked, dtype=np.float64).reshape(B)
+    return on, pair
+
+
 def constraint_energies(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
-                        cfg: ConstraintConfig, prev: torch.Tensor | None = None) -> Energies:
+                        cfg: ConstraintConfig, prev: torch.Tensor | None = None,
+                        active: torch.Tensor | None = None) -> Energies:
     """E_R, E_B, E_D (each (B,)) of physical chunks F, v (B, H); differentiable in F and v.
 
     Zero for chunks of non-process stages and for a disabled term (``use_roughness``,
-    ``use_feasibility``).
+    ``use_feasibility``). ``active`` (B, H) bool, optional: the steps the constraints cover (SRDP:
+    the steps in the env's process mode); the others add nothing, and a rate term needs its step
+    and the one before it covered.
     """
     if F.shape != v.shape or F.dim() != 2:
         raise ValueError(f"F and v must be (B, H) of one shape, got {tuple(F.shape)} and {tuple(v.shape)}")
     B, H = F.shape
+    if active is not None and tuple(active.shape) != (B, H):
+        raise ValueError(f"active must be (B, H) = ({B}, {H}), got {tuple(active.shape)}")
     rows = table.gather(stage_idx)
     mask = rows["is_process"]
     zero = torch.zeros(B, dtype=F.dtype, device=F.device)
+    on = torch.ones(B, H, dtype=F.dtype, device=F.device) if active is None else active.to(F)
     if cfg.use_roughness:
         err = predicted_log_ra(F, v, stage_idx, table) - rows["log_target"].unsqueeze(-1)
-        E_R = torch.where(mask, (cfg.step_weights(H, F) * err**2).sum(-1), zero)
+        E_R = torch.where(mask, (cfg.step_weights(H, F) * on * err**2).sum(-1), zero)
     else:
         E_R = zero
     if not cfg.use_feasibility:
@@ -61,17 +78,19 @@ def constraint_energies(F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tenso
     sF = torch.where(mask, rows["F_max"] - rows["F_min"], one).unsqueeze(-1)
     sv = torch.where(mask, rows["v_max"] - rows["v_min"], one).unsqueeze(-1)
     relu = torch.relu
-    E_B = (((relu(F - rows["F_max"].unsqueeze(-1)) ** 2 + relu(rows["F_min"].unsqueeze(-1) - F) ** 2) / sF**2).sum(-1)
-           + ((relu(v - rows["v_max"].unsqueeze(-1)) ** 2 + relu(rows["v_min"].unsqueeze(-1) - v) ** 2) / sv**2).sum(-1))
+    E_B = ((((relu(F - rows["F_max"].unsqueeze(-1)) ** 2 + relu(rows["F_min"].unsqueeze(-1) - F) ** 2) / sF**2)
+            + ((relu(v - rows["v_max"].unsqueeze(-1)) ** 2 + relu(rows["v_min"].unsqueeze(-1) - v) ** 2) / sv**2))
+           * on).sum(-1)
     p = _prev_tensor(prev, B, F)
     linked = torch.isfinite(p).all(-1)
     F_prev = torch.cat([torch.where(linked, p[:, 0], F[:, 0].detach()).unsqueeze(-1), F[:, :-1]], dim=-1)
     v_prev = torch.cat([torch.where(linked, p[:, 1], v[:, 0].detach()).unsqueeze(-1), v[:, :-1]], dim=-1)
     dF_over = relu((F - F_prev).abs() - rows["dF"].unsqueeze(-1))
     dv_over = relu((v - v_prev).abs() - rows["dv"].unsqueeze(-1))
-    first = torch.ones(B, H, dtype=F.dtype, device=F.device)
-    first[:, 0] = linked.to(F.dtype)   # an unlinked first step has no rate term
-    E_D = ((dF_over**2 / sF**2 + dv_over**2 / sv**2) * first).sum(-1)
+    pair = on.clone()                   # a rate term needs both of its steps covered
+    pair[:, 1:] = pair[:, 1:] * on[:, :-1]
+    pair[:, 0] = pair[:, 0] * linked.to(F.dtype)   # an unlinked first step has no rate term
+    E_D = ((dF_over**2 / sF**2 + dv_over**2 / sv**2) * pair).sum(-1)
     return Energies(E_R, torch.where(mask, E_B, zero), torch.where(mask, E_D, zero))
 
 
@@ -137,8 +156,11 @@ class GuidancePlan:
 
     * E_R: ``2 w_t e_t alpha / F_t`` (and ``gamma / v_t``), ``e_t`` the log-Ra error, 0 below the log floor;
     * E_B: ``2 (relu(F - F_max) - relu(F_min - F)) / s_F^2``;
-    * E_D: ``r_t - r_{t+1}`` with ``r_t = 2 first_t relu(|d_t| - dF) sign(d_t) / s_F^2``,
+    * E_D: ``r_t - r_{t+1}`` with ``r_t = 2 pair_t relu(|d_t| - dF) sign(d_t) / s_F^2``,
       ``d_t = F_t - F_{t-1}``: F_t is the current value of step t and the previous value of t + 1.
+
+    With ``active`` (the steps the constraints cover, :func:`constraint_energies`), E_R and E_B
+    terms are multiplied by ``on_t`` and the rate terms by ``pair_t`` (:func:`step_masks`).
     """
 
     _COLUMNS = ("log_C_bar", "log_target", "F_min", "v_min", "F_max", "v_max", "dF", "dv")
@@ -163,24 +185,33 @@ class GuidancePlan:
             p = _prev_array(prev, B)
             linked = np.isfinite(p).all(-1).reshape(B, 1, 1)
             self.prev = np.where(linked, p.reshape(B, 2, 1), 0.0)            # (B, 2, 1); 0 where unlinked
-            self.first = np.ones((B, 1, H))                                   # 0: step 1 has no link
-            self.first[:, :, :1] = linked
+            self.linked = linked.reshape(B)
+            self.first = step_masks(None, B, H, self.linked)[1].reshape(B, 1, H)   # 0: step 1 has no link
             self.lo, self.hi, self.step = col[:, 2:4], col[:, 4:6], col[:, 6:8]   # (B, 2, 1) each
             span = np.where(mask, self.hi - self.lo, 1.0)
             self.k = 2.0 * cfg.gamma_P / span**2 * mask                       # (B, 2, 1)
 
-    def gradients(self, X: np.ndarray) -> np.ndarray:
-        """dG/dX (B, 2, H) at physical X = (F, v) (B, 2, H) (numpy float64)."""
+    def gradients(self, X: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """dG/dX (B, 2, H) at physical X = (F, v) (B, 2, H) (numpy float64); ``active`` (B, H) bool,
+        optional: the steps the constraints cover (all when None)."""
+        B, _, H = X.shape
+        on = None if active is None else np.asarray(active, dtype=np.float64).reshape(B, 1, H)
         if self.rough:
             Xc = np.maximum(X, LOG_FLOOR)
             c = self.c_R * (self.err0 + (self.coef * np.log(Xc)).sum(1))      # (B, H)
+            if on is not None:
+                c = c * on[:, 0]
             g = np.where(X >= LOG_FLOOR, c[:, None, :] * self.coef / Xc, 0.0)
         else:
             g = np.zeros_like(X)
         if self.feas:
             bound = X - np.minimum(np.maximum(X, self.lo), self.hi)            # relu(X - hi) - relu(lo - X)
+            pair = self.first
+            if on is not None:
+                bound = bound * on
+                pair = step_masks(on[:, 0], B, H, self.linked)[1].reshape(B, 1, H)
             d = X - np.concatenate((self.prev, X[..., :-1]), axis=-1)         # X_t - X_{t-1}
-            r = self.first * (d - np.minimum(np.maximum(d, -self.step), self.step))   # sign(d) relu(|d| - step)
+            r = pair * (d - np.minimum(np.maximum(d, -self.step), self.step))   # sign(d) relu(|d| - step)
             r[..., :-1] -= r[..., 1:]
             g += self.k * (bound + r)
         return g
@@ -189,20 +220,25 @@ class GuidancePlan:
 def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
                   cfg: ConstraintConfig, prev: torch.Tensor | None = None, layout: ActionLayout = ActionLayout(),
                   scale: float = 1.0, rows: dict[str, torch.Tensor] | None = None, with_info: bool = True,
-                  plan: GuidancePlan | None = None) -> tuple[torch.Tensor, GuidanceInfo | None]:
+                  plan: GuidancePlan | None = None,
+                  active: torch.Tensor | np.ndarray | None = None) -> tuple[torch.Tensor, GuidanceInfo | None]:
     """One guidance update of the normalised chunk x (B, H, A):
     ``x - scale * (gamma_R dE_R/dx + gamma_P dE_P/dx)`` (each element's change clamped to
     ``max_guidance_step``). Only the F and v columns change; x is not modified in place. Gradients
     are :class:`GuidancePlan`'s closed form (pass ``plan`` to reuse one across the steps of a
-    chunk), chained through the (affine) normaliser. ``with_info=False`` skips the energies report
-    (the sampler does not read it) and returns None in its place."""
+    chunk), chained through the (affine) normaliser. ``active`` (B, H) bool, optional: the steps the
+    constraints cover (the others keep their values; :func:`constraint_energies`).
+    ``with_info=False`` skips the energies report (the sampler does not read it) and returns None in
+    its place."""
     B, H, A = x.shape
     plan = plan or GuidancePlan(stage_idx, table, cfg, B, H, prev, rows)
     cols = [layout.force, layout.feed]
     half, offset = _affine(normaliser, layout, A).stacked      # phys = x * half + offset, (1, 2, 1) each
     xn = x.numpy(force=True)
     X = xn[..., cols].transpose(0, 2, 1) * half + offset     # (B, 2, H) physical, float64
-    d = (-scale) * half * plan.gradients(X)
+    act = None if active is None else (active.numpy(force=True) if isinstance(active, torch.Tensor)
+                                       else np.asarray(active)).astype(bool).reshape(B, H)
+    d = (-scale) * half * plan.gradients(X, act)
     m = cfg.max_guidance_step
     if m is not None:
         d = np.minimum(np.maximum(d, -m), m)
@@ -213,7 +249,8 @@ def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tens
     if not with_info:
         return out, None
     phys = normaliser.unnormalize(x)
-    en = constraint_energies(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, cfg, prev)
+    en = constraint_energies(phys[..., layout.force], phys[..., layout.feed], stage_idx, table, cfg, prev,
+                             None if act is None else torch.from_numpy(act))
     return out, GuidanceInfo(_detach(en), float(np.abs(d).max()) if x.numel() else 0.0)
 
 

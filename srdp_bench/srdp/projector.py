@@ -3,6 +3,7 @@ the projection of a normalised chunk (see :mod:`srdp_bench.srdp.constraints`).""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -35,7 +36,11 @@ class ChunkProjector:
     is the nearest such point; ``infeasible``.
 
     Only the first ``cfg.projection_horizon`` steps of a chunk are projected (the executed ones of
-    a receding-horizon policy; all of them by default).
+    a receding-horizon policy; all of them by default). Where only some of them are covered (an
+    ``active`` mask: SRDP's steps in the env's process mode), each run of consecutive covered steps
+    is projected as a chunk of its own, by a projector of the run's length; only a run that starts
+    at the first step keeps the link to the last executed step, and the uncovered steps come back
+    as given (:meth:`project_steps`).
 
     One instance owns two persistent OSQP problems (hard, as DAQP's fallback, and slack), set up
     on construction, whose sparsity patterns are fixed by the projected horizon; chunks and
@@ -49,6 +54,7 @@ class ChunkProjector:
         self._hard = _QP(self.H, soft=False, cfg=cfg)
         self._soft = _QP(self.H, soft=True, cfg=cfg)
         self._table_ref, self._table_consts = None, []
+        self._runs: dict[int, ChunkProjector] = {}    # projectors of shorter runs of covered steps
 
     def _stage_constants(self, table: StageTable) -> list[tuple | None]:
         """Per stage of the table, the :class:`ChunkParams` fields before the link (alpha ... dv),
@@ -162,6 +168,39 @@ class ChunkProjector:
             return _exps(a_r), _exps(b_r), True, max(in_set, rates), n_qp
         return _exps(a), _exps(b), bool(viol > cfg.feas_tol), viol, n_qp
 
+    def _run_projector(self, n: int) -> "ChunkProjector":
+        """A projector of horizon n <= H with this one's settings (cached; this one for n = H)."""
+        if n == self.H:
+            return self
+        sub = self._runs.get(n)
+        if sub is None:
+            sub = self._runs[n] = ChunkProjector(dataclasses.replace(self.cfg, projected_steps=n))
+        return sub
+
+    def project_steps(self, F0: list[float], v0: list[float], p: "ChunkParams", active: list[bool] | None,
+                      relaxed_only: bool = False) -> tuple[list[float], list[float], bool, float, int]:
+        """:meth:`_project` of the covered steps only (``active``, H bools; None: all): each run of
+        consecutive covered steps is projected on its own, with the link to the last executed step
+        only if it starts at the first step; uncovered steps come back as given. Returns lists and
+        the runs' combined flags: (F, v, any infeasible, largest violation, QPs solved)."""
+        H = self.H
+        if active is None or all(active):
+            return self._project(F0, v0, p, relaxed_only)
+        F, v = list(F0), list(v0)
+        infeasible, viol, n_qp, t = False, 0.0, 0, 0
+        while t < H:
+            if not active[t]:
+                t += 1
+                continue
+            end = t
+            while end < H and active[end]:
+                end += 1
+            q = p if t == 0 else dataclasses.replace(p, F_prev=math.nan, v_prev=math.nan)
+            F[t:end], v[t:end], inf_run, viol_run, n_run = self._run_projector(end - t)._project(
+                F0[t:end], v0[t:end], q, relaxed_only)
+            infeasible, viol, n_qp, t = infeasible or inf_run, max(viol, viol_run), n_qp + n_run, end
+        return F, v, infeasible, viol, n_qp
+
     def _clean(self, y: np.ndarray, p: "ChunkParams") -> tuple[list[float], list[float], float]:
         """A QP solution y (2H,) clipped to the bands and, if it is still outside the strip by more
         than round-off (an unpolished solution, ~eps), re-projected onto bands ∩ strip where that
@@ -182,10 +221,11 @@ class ChunkProjector:
         return a, b, max(in_set, rates)
 
     # -- a batch
-    def project_arrays(self, F: np.ndarray, v: np.ndarray, plan: "ProjectionPlan", relaxed_only: bool = False):
+    def project_arrays(self, F: np.ndarray, v: np.ndarray, plan: "ProjectionPlan", relaxed_only: bool = False,
+                       active: np.ndarray | None = None):
         """Project B chunks (B, horizon) of physical F, v (numpy) with ``plan``'s constants: returns
-        (F, v, infeasible, violation, iterations) as numpy arrays. Skipped rows, and the steps past
-        ``projected_steps``, come back as given."""
+        (F, v, infeasible, violation, iterations) as numpy arrays. Skipped rows, the steps past
+        ``projected_steps`` and the steps ``active`` (B, horizon) bool leaves out come back as given."""
         B, T, Hp = F.shape[0], self.cfg.horizon, self.H
         if F.shape != v.shape or F.ndim != 2 or F.shape[1] != T or B != len(plan.params):
             raise ValueError(f"F and v must be ({len(plan.params)}, {T}), got {F.shape} and {v.shape}")
@@ -193,8 +233,8 @@ class ChunkProjector:
         infeasible, viol, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
         for i, p in enumerate(plan.params):
             if p is not None:
-                outF[i, :Hp], outv[i, :Hp], infeasible[i], viol[i], iters[i] = self._project(
-                    F[i, :Hp].tolist(), v[i, :Hp].tolist(), p, relaxed_only)
+                outF[i, :Hp], outv[i, :Hp], infeasible[i], viol[i], iters[i] = self.project_steps(
+                    F[i, :Hp].tolist(), v[i, :Hp].tolist(), p, _covered(active, i, Hp), relaxed_only)
         return outF, outv, infeasible, viol, iters
 
     def __call__(self, F: torch.Tensor, v: torch.Tensor, stage_idx: torch.Tensor, table: StageTable,
@@ -241,6 +281,15 @@ class ProjectionPlan:
         return ProjectionResult(F=torch.from_numpy(F).to(**kw), v=torch.from_numpy(v).to(**kw),
                                 infeasible=t(infeasible), violation=torch.from_numpy(viol).to(**kw),
                                 iterations=torch.from_numpy(iters), skipped=t(self.skipped))
+
+
+def _covered(active, i: int, H: int) -> list[bool] | None:
+    """Chunk i's first H entries of an ``active`` mask (B, T) as bools, or None (all covered)."""
+    if active is None:
+        return None
+    row = active[i]
+    row = row.tolist() if hasattr(row, "tolist") else list(row)
+    return [bool(e) for e in row[:H]]
 
 
 _PROJECTORS: dict[tuple, ChunkProjector] = {}
@@ -290,10 +339,13 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
                     layout: ActionLayout = ActionLayout(), relaxed_only: bool = False,
                     plan: ProjectionPlan | None = None,
                     diagnostics: Literal["result", "record", "none"] = "result",
+                    active: torch.Tensor | np.ndarray | None = None,
                     ) -> tuple[torch.Tensor, ProjectionResult | ProjectionRecord | None]:
     """Project the F, v columns of a normalised chunk x (B, H, A) and write them back normalised
     (other columns and skipped chunks untouched; x is not modified in place; ``relaxed_only``:
-    bands ∩ strip only). The normaliser must be affine per column (:class:`AffineColumns`). Pass
+    bands ∩ strip only). ``active`` (B, H) bool, optional: the steps the constraints cover (the
+    others untouched; :meth:`ChunkProjector.project_steps`; a chunk with none is not projected).
+    The normaliser must be affine per column (:class:`AffineColumns`). Pass
     ``plan`` to reuse one across the projected steps of a chunk. ``diagnostics``: "result" returns
     the :class:`ProjectionResult`, "record" a :class:`ProjectionRecord` that builds it when asked
     (a policy's loop then pays only for the projection), "none" returns None."""
@@ -305,15 +357,20 @@ def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Te
     lo_F, h_F, lo_v, h_v = _affine(normaliser, layout, A).floats
     xn = x.numpy(force=True)                               # (B, T, A); numpy indexing costs less than torch's
     on = xn.copy()
+    if isinstance(active, torch.Tensor):
+        active = active.numpy(force=True)
     rows = []
     for i, p in enumerate(plan.params):
-        if p is None:                                      # skipped chunks keep their exact values
+        covered = _covered(active, i, Hp)
+        if p is None or (covered is not None and not any(covered)):   # skipped chunks keep their exact values
             continue
-        F, v, infeasible, viol, n_qp = projector._project([lo_F + (e + 1.0) * h_F for e in xn[i, :Hp, f].tolist()],
-                                                          [lo_v + (e + 1.0) * h_v for e in xn[i, :Hp, fv].tolist()],
-                                                          p, relaxed_only)
+        F, v, infeasible, viol, n_qp = projector.project_steps([lo_F + (e + 1.0) * h_F for e in xn[i, :Hp, f].tolist()],
+                                                               [lo_v + (e + 1.0) * h_v for e in xn[i, :Hp, fv].tolist()],
+                                                               p, covered, relaxed_only)
         chunk = on[i]
         for t in range(Hp):                                # scalar writes: cheaper than two list-to-array ones
+            if covered is not None and not covered[t]:     # uncovered steps keep their exact values
+                continue
             chunk[t, f] = (F[t] - lo_F) / h_F - 1.0
             chunk[t, fv] = (v[t] - lo_v) / h_v - 1.0
         rows.append((i, F, v, infeasible, viol, n_qp))
