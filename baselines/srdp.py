@@ -53,6 +53,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -205,10 +206,12 @@ class SRDPPolicy(DiffusionPolicy):
         c = self.codec
         self.layout = ActionLayout(force=c.encoded_index(ENV_LAYOUT.force), feed=c.encoded_index(ENV_LAYOUT.feed),
                                    omega=c.encoded_index(ENV_LAYOUT.omega))
-        # the env's process mode (spindle on and a pressing force), in the encoded chunk's columns
-        self._spindle_col = c.encoded_index(TASK_ACTION.spindle)
-        off_on = c.binary.get(TASK_ACTION.spindle)
-        self._spindle_on = (lambda s: s >= 0.5 * (off_on[0] + off_on[1])) if off_on and off_on[1] > 0 else (lambda s: s > 0)
+        # the env's process mode (spindle on and a pressing force), as thresholds on two normalised columns
+        off_on = c.binary.get(TASK_ACTION.spindle)     # decoded on at or above the midpoint; else on above 0
+        spindle_on = 0.5 * (off_on[0] + off_on[1]) if off_on is not None and off_on[1] > 0 else math.nextafter(0.0, 1.0)
+        self._mode_cols = (c.encoded_index(TASK_ACTION.spindle), self.layout.force)
+        self._mode_at = tuple(_normalised_threshold(self.normalizers["action"], col, at) for col, at in
+                              zip(self._mode_cols, (spindle_on, TASK_ACTION.process_min_force)))
         self.stage_obs = ObsHistory(model.stage_history)
         T = model.transition.to(self.device)
         ordered = bool(self.method_config.get("ordered_stages", True))
@@ -271,13 +274,14 @@ class SRDPPolicy(DiffusionPolicy):
         record = self._last_projection_record
         return None if record is None else record.result()
 
-    def process_steps(self, x: torch.Tensor) -> torch.Tensor:
+    def process_steps(self, x: torch.Tensor) -> np.ndarray:
         """(B, T) bool: the steps of a normalised chunk x (B, T, A) that run in the env's process mode,
         as the task publishes it (spindle on and F >= ``process_min_force``; the steps the harness
         monitors). The constraints cover only these: an approach, a lift or a move between passes
         commands no pressing force, and the bands must not turn it into one."""
-        a = self.normalizers["action"].unnormalize(x)
-        return self._spindle_on(a[..., self._spindle_col]) & (a[..., self.layout.force] >= TASK_ACTION.process_min_force)
+        xn = x.numpy(force=True)
+        (s, f), (s_at, f_at) = self._mode_cols, self._mode_at
+        return (xn[..., s] >= s_at) & (xn[..., f] >= f_at)
 
     def current_posterior(self, obs_n: torch.Tensor) -> torch.Tensor:
         """The filtered posterior; without one (``predict_chunk`` called directly) g_phi on the given history."""
@@ -342,6 +346,15 @@ class SRDPPolicy(DiffusionPolicy):
         self.chunk_timing = timing
         return self.model.sample(obs_n, e, noise=noise, generator=self.generator, guide=guide, project=project,
                                  k_c=cc.k_c)
+
+
+def _normalised_threshold(norm, col: int, at: float) -> float:
+    """The normalised value at and above which column ``col`` of ``norm`` unnormalises to >= ``at``
+    (the min-max map is increasing; a constant column is always or never above it)."""
+    lo, hi = float(norm.low[col]), float(norm.high[col])
+    if hi - lo < norm.eps:
+        return -math.inf if lo >= at else math.inf
+    return (at - lo) / (0.5 * (hi - lo)) - 1.0
 
 
 @register_method(NAME, variants=tuple(v for v in ABLATIONS if v != NAME))

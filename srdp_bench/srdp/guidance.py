@@ -236,8 +236,8 @@ def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tens
     half, offset = _affine(normaliser, layout, A).stacked      # phys = x * half + offset, (1, 2, 1) each
     xn = x.numpy(force=True)
     X = xn[..., cols].transpose(0, 2, 1) * half + offset     # (B, 2, H) physical, float64
-    act = None if active is None else (active.numpy(force=True) if isinstance(active, torch.Tensor)
-                                       else np.asarray(active)).astype(bool).reshape(B, H)
+    act = None if active is None else np.asarray(active.numpy(force=True) if isinstance(active, torch.Tensor)
+                                                 else active, dtype=bool).reshape(B, H)
     d = (-scale) * half * plan.gradients(X, act)
     m = cfg.max_guidance_step
     if m is not None:
