@@ -59,6 +59,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from srdp_bench.dataset import DemoDataset
+from srdp_bench.diffusion.frozen import FrozenModule
 from srdp_bench.diffusion.model import DiffusionConfig, DiffusionModel
 from srdp_bench.diffusion.policy import DiffusionPolicy
 from srdp_bench.diffusion.queue import ObsHistory
@@ -101,6 +102,9 @@ class SRDPModel(nn.Module):
             raise ValueError(f"transition must be ({num_stages}, {num_stages}), got {tuple(T.shape)}")
         self.register_buffer("transition", T.float().clone())
         self.num_stages, self.stage_history = int(num_stages), int(stage_history)
+        # MLP_s at deployment: a frozen graph, the same bits as eager. (g_phi stays eager: a frozen
+        # GRU differs from eager in the last bits for batches of 2-3 histories.)
+        self.frozen_stage_embed = FrozenModule(self.stage_embed)
 
     @property
     def cfg(self) -> DiffusionConfig:
@@ -111,7 +115,7 @@ class SRDPModel(nn.Module):
 
     def condition(self, z: torch.Tensor, active: torch.Tensor | bool = True) -> torch.Tensor:
         """e = m * MLP_s(z); ``active`` False (or a 0 entry of a (B,) mask) gives the zero embedding."""
-        e = self.stage_embed(z)
+        e = self.frozen_stage_embed(z)
         if isinstance(active, bool):
             return e if active else torch.zeros_like(e)
         return e * active.to(e).unsqueeze(-1)
@@ -221,6 +225,7 @@ class SRDPPolicy(DiffusionPolicy):
         self.last_executed: torch.Tensor | None = None   # (B, 2) last executed (F, v)
         self._last_projection_record = None   # of the last chunk's executed (k = 0) projection
         self.last_stage: torch.Tensor | None = None
+        self._last_rows: dict[str, torch.Tensor] | None = None   # table rows of last_stage
         self.chunk_timing: dict[str, float] = {}   # wall s in the guide / project hooks of the last chunk
 
     # -------------------------------------------------------------- construction
@@ -242,6 +247,7 @@ class SRDPPolicy(DiffusionPolicy):
         self.filter.reset()
         self.last_executed = None
         self.last_stage = None
+        self._last_rows = None
 
     @torch.no_grad()
     def observe_stage(self, obs: torch.Tensor) -> torch.Tensor:
@@ -257,11 +263,11 @@ class SRDPPolicy(DiffusionPolicy):
         self.last_executed = torch.stack([a[:, ENV_LAYOUT.force], a[:, ENV_LAYOUT.feed]], -1).detach().clone()
         return a
 
-    def _prev_link(self, stage: torch.Tensor, B: int) -> torch.Tensor | None:
-        """(B, 2) last executed (F, v) where it lies in the stage's bands, NaN elsewhere (no link)."""
+    def _prev_link(self, rows: dict[str, torch.Tensor], B: int) -> torch.Tensor | None:
+        """(B, 2) last executed (F, v) where it lies in the bands of its chunk's stage (``rows``, from
+        ``table.gather``), NaN elsewhere (no link)."""
         if self.last_executed is None or self.last_executed.shape[0] != B:
             return None
-        rows = self.table.gather(stage)
         p = self.last_executed.to(self.table.F_min)
         inside = (rows["is_process"] & (p[:, 0] >= rows["F_min"]) & (p[:, 0] <= rows["F_max"])
                   & (p[:, 1] >= rows["v_min"]) & (p[:, 1] <= rows["v_max"]))
@@ -293,9 +299,8 @@ class SRDPPolicy(DiffusionPolicy):
     @torch.no_grad()
     def predict_chunk(self, obs_hist: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
         chunk = super().predict_chunk(obs_hist, noise)
-        stage = self.last_stage
-        if self.components["stage"] and stage is not None:
-            rows = self.table.gather(stage)
+        rows = self._last_rows                       # the stage rows of the chunk just sampled
+        if self.components["stage"] and rows is not None:
             proc = rows["is_process"]
             omega = torch.where(proc.unsqueeze(-1), rows["omega"].to(chunk).unsqueeze(-1), chunk[..., ENV_LAYOUT.omega])
             chunk = chunk.clone()
@@ -309,14 +314,14 @@ class SRDPPolicy(DiffusionPolicy):
         self.last_stage = stage
         e = self.model.condition(post, active=self.components["stage"])
         cc, norm, table, layout = self.constraints, self.normalizers["action"], self.table, self.layout
-        prev = self._prev_link(stage, B)
-        rows = table.gather(stage)
+        rows = self._last_rows = table.gather(stage)
+        prev = self._prev_link(rows, B)
         constrained = bool(rows["is_process"].any()) and (cc.use_roughness or cc.use_feasibility)
         guide = project = None
         timing = dict(guidance_s=0.0, projection_s=0.0, guidance_calls=0, projection_calls=0)
         if constrained:
             t0 = time.perf_counter()     # each plan's set-up counts towards its own time
-            plan = GuidancePlan(stage, table, cc, B, cc.horizon, prev, rows)
+            plan = GuidancePlan(stage, table, cc, B, cc.horizon, prev)
             t1 = time.perf_counter()
             projection_plan = ProjectionPlan(self.projector, stage, table, prev)
             timing["guidance_s"] += t1 - t0

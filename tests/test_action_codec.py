@@ -211,6 +211,20 @@ def test_the_frame_ignores_the_workpiece_height_so_a_pressed_mount_does_not_move
     assert torch.equal(codec.encode(a, sunk), codec.encode(a, obs))
 
 
+@pytest.mark.parametrize("shape", [(1, 8), (1, 2), (5,), (4, 8), (300,)])
+def test_localising_every_triplet_at_once_gives_the_bits_of_each_triplet_on_its_own(shape):
+    """localize_obs reads the frame once for all triplets; each triplet must come out exactly as
+    to_local gives it alone (the policies' observations, and so every recorded episode, rest on it)."""
+    g = torch.Generator().manual_seed(11)
+    _, frame = _framed_codec()
+    obs = torch.randn(*shape, 60, generator=g) * 0.3
+    obs[..., POSE + 3:POSE + 7] = _yaw_quat(0.2 * torch.randn(*shape, generator=g))
+    want = obs.clone()
+    for s in (LEFT, RIGHT, VAC):
+        want[..., s:s + 3] = frame.to_local(obs[..., s:s + 3], obs)
+    assert torch.equal(frame.localize_obs(obs), want)
+
+
 def test_an_observation_normaliser_with_a_frame_localises_before_scaling_and_saves_it():
     g = torch.Generator().manual_seed(6)
     _, frame = _framed_codec()

@@ -91,3 +91,22 @@ def test_an_untraceable_module_warns_once_and_runs_eagerly():
             out = f(x)
         assert torch.equal(out[0], x * 2)
         assert f.runner(x) is f.net
+
+
+@pytest.mark.parametrize("B", [1, 3, 8])
+def test_srdp_stage_embedding_frozen_equals_eager_bit_for_bit(B):
+    """SRDP computes its stage condition e = MLP_s(z) through a frozen graph at every chunk; it must
+    be eager's."""
+    from srdp_bench.baselines.srdp import SRDPModel
+
+    torch.manual_seed(0)
+    m = SRDPModel(SMALL, (7,), 5, num_stages=4, stage_history=8, stage_hidden=16, stage_embed_dim=4).eval()
+    z = torch.softmax(torch.randn(B, 4), -1)
+    with torch.no_grad():
+        with sampling_backend("eager"):
+            want = m.condition(z)
+        with sampling_backend("frozen"):
+            got = m.condition(z)
+    assert torch.equal(got, want) and m.frozen_stage_embed._graphs, "the frozen graph must have been used"
+    m.train()                                          # training: the eager module, with gradients
+    assert m.condition(z).requires_grad and m.frozen_stage_embed.runner(z) is m.stage_embed

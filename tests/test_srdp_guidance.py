@@ -250,3 +250,40 @@ def test_guidance_leaves_uncovered_steps_alone(table):
     head = constraint_energies(F[:1, :4], v[:1, :4], idx[:1], table, cfg, prev[:1])
     torch.testing.assert_close(info.energies.E_P[:1], alone.E_P + head.E_P)
     torch.testing.assert_close(info.energies.E_R[:1], alone.E_R + head.E_R)
+
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), linked=st.booleans(), covered=st.sampled_from(["all", "some", "none"]),
+       layout=st.sampled_from([(14, 13), (13, 14), (14, 10)]))
+def test_guidance_bits_do_not_depend_on_how_the_plan_and_columns_are_read(table, seed, linked, covered, layout):
+    """The plan built from the table's cached columns equals one built from gathered rows, an
+    all-covered mask equals no mask, and adjacent F, v columns (read as a view, in either order)
+    give the bits that a list index gives."""
+    cfg = ConstraintConfig(gamma_R=0.3, gamma_P=0.1)
+    lay = ActionLayout(force=layout[0], feed=layout[1], omega=16)
+    norm = Affine()
+    norm.high[lay.force], norm.high[lay.feed] = 30.0, 0.07
+    x = _sample(seed, B=3, lo=-1.4, hi=1.4).float()
+    idx = torch.tensor([1, 2, 4])
+    g = torch.Generator().manual_seed(seed)
+    prev = torch.tensor([[12.0, 0.03], [9.0, 0.02], [10.0, 0.03]], dtype=torch.float64) if linked else None
+    active = {"all": torch.ones(3, 16, dtype=torch.bool), "none": None,
+              "some": torch.rand(3, 16, generator=g) < 0.6}[covered]
+    cached = GuidancePlan(idx, table, cfg, 3, 16, prev)
+    gathered = GuidancePlan(idx, table, cfg, 3, 16, prev, table.gather(idx))
+    out, _ = guidance_step(x, norm, idx, table, cfg, prev, lay, active=active, plan=cached, with_info=False)
+    ref, _ = guidance_step(x, norm, idx, table, cfg, prev, lay, active=active, plan=gathered, with_info=False)
+    assert torch.equal(out, ref)
+    if covered == "all":
+        bare, _ = guidance_step(x, norm, idx, table, cfg, prev, lay, plan=gathered, with_info=False)
+        assert torch.equal(out, bare)
+    # the list-index reference: the columns read and written by fancy indexing
+    cols = [lay.force, lay.feed]
+    half = (norm.high - norm.low)[cols].numpy().reshape(1, 2, 1) / 2
+    xn = x.numpy()
+    X = xn[..., cols].transpose(0, 2, 1) * half + (norm.low[cols].numpy().reshape(1, 2, 1) + half)
+    d = np.clip(-half * gathered.gradients(X, None if active is None else active.numpy()), -0.25, 0.25)
+    want = xn.copy()
+    want[..., cols] += d.transpose(0, 2, 1).astype(np.float32)
+    assert np.array_equal(out.numpy(), want)

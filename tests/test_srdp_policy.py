@@ -195,7 +195,7 @@ def test_projected_chunks_lie_in_the_feasible_set(trained, variant):
     pol.filter.posterior = torch.nn.functional.one_hot(stage, 5).float()
     # linked chunks: last executed command inside the band for rows 0, 1; outside for rows 2, 3
     pol.last_executed = torch.tensor([[10.0, 0.03], [20.0, 0.02], [40.0, 0.03], [10.0, 0.5]])
-    prev = pol._prev_link(stage, B)
+    prev = pol._prev_link(pol.table.gather(stage), B)
     assert torch.isfinite(prev[:2]).all() and torch.isnan(prev[2:]).all()
     chunk = pol.predict_chunk(obs, noise=torch.randn(B, 16, pol.codec.encoded_dim,
                                                      generator=torch.Generator().manual_seed(0)))

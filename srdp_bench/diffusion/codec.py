@@ -158,10 +158,13 @@ class PlanarFrame:
 
     def to_local(self, p: torch.Tensor, ref_obs: torch.Tensor) -> torch.Tensor:
         """World points ``p`` (..., 3) -> frame coordinates; ``ref_obs`` broadcasts against ``p[..., 0]``."""
-        o, yaw = self.origin_yaw(ref_obs)
+        o, c, s = self._origin_cos_sin(ref_obs)
         dx, dy = p[..., 0] - o[..., 0], p[..., 1] - o[..., 1]
-        c, s = torch.cos(yaw), torch.sin(yaw)
         return torch.stack([c * dx + s * dy, -s * dx + c * dy, p[..., 2]], dim=-1)
+
+    def _origin_cos_sin(self, ref_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        o, yaw = self.origin_yaw(ref_obs)
+        return o, torch.cos(yaw), torch.sin(yaw)
 
     def to_world(self, q: torch.Tensor, ref_obs: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`to_local`."""
@@ -174,10 +177,24 @@ class PlanarFrame:
         """States (..., D) with each ``obs_points`` triplet in this frame (each state its own frame)."""
         if not self.obs_points:
             return obs
+        # every triplet at once, with the frame read once: the same elementwise arithmetic as
+        # to_local's per triplet (so the same bits), in a few calls instead of a dozen per triplet
+        o, c, s = self._origin_cos_sin(obs)
+        xi, yi = self._xy_index(obs.device)
+        dx, dy = obs[..., xi] - o[..., :1], obs[..., yi] - o[..., 1:]
+        c, s = c.unsqueeze(-1), s.unsqueeze(-1)
         out = obs.clone()
-        for i in self.obs_points:
-            out[..., i:i + 3] = self.to_local(obs[..., i:i + 3], obs)
+        out[..., xi] = c * dx + s * dy
+        out[..., yi] = -s * dx + c * dy
         return out
+
+    def _xy_index(self, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The localised triplets' x and y indices, (P,) long each on ``device`` (cached)."""
+        cached = getattr(self, "_xy", None)
+        if cached is None or cached[0].device != torch.device(device):
+            xi = torch.tensor(self.obs_points, dtype=torch.long, device=device)
+            cached = self._xy = (xi, xi + 1)
+        return cached
 
     def state_dict(self) -> dict:
         return {"pose_index": self.pose_index, "obs_points": list(self.obs_points)}

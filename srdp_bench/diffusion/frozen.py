@@ -1,4 +1,4 @@
-"""Frozen TorchScript graphs of small modules, for sampling (the denoiser, SRDP's stage network).
+"""Frozen TorchScript graphs of small modules, for sampling (the denoiser, SRDP's stage embedding).
 
 A 16-step DDIM chunk calls the denoiser 16 times on a batch of one (or of a few envs). On a CPU most
 of an eager call is Python and dispatcher overhead between ~60 small kernels, not arithmetic.

@@ -76,7 +76,7 @@ class MinMaxNormalizer:
         y = (x - low) * scale - 1.0
         if self.clamp is not None:
             y = y.clamp(-self.clamp, self.clamp)
-        return torch.where(self._const.to(x.device), torch.zeros_like(y), y)
+        return y.masked_fill(self._const.to(x.device), 0.0)
 
     def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
         low, high = self.low.to(y.device, y.dtype), self.high.to(y.device, y.dtype)

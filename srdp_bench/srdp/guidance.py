@@ -111,12 +111,16 @@ class GuidanceInfo:
 class AffineColumns(NamedTuple):
     """An affine normaliser's F and v columns, ``phys = lo + (x + 1) half``, in the forms the
     hot paths read: ``lo``, ``half`` (2,) arrays; ``floats`` = (lo_F, half_F, lo_v, half_v);
-    ``stacked`` = (half, lo + half), each (1, 2, 1), so that ``phys = x * half + (lo + half)``."""
+    ``stacked`` = (half, lo + half), each (1, 2, 1), so that ``phys = x * half + (lo + half)``;
+    ``neg_half`` = -half (1, 2, 1); ``columns``: the index of the (F, v) columns on the last axis
+    (a slice where they are adjacent, so that reads and writes are views, else the list)."""
 
     lo: np.ndarray
     half: np.ndarray
     floats: tuple[float, float, float, float]
     stacked: tuple[np.ndarray, np.ndarray]
+    neg_half: np.ndarray
+    columns: slice | list[int]
 
 
 _AFFINE: "weakref.WeakKeyDictionary[Normaliser, dict]" = weakref.WeakKeyDictionary()
@@ -133,10 +137,31 @@ def _affine(normaliser: Normaliser, layout: ActionLayout, A: int) -> AffineColum
     cols = [layout.force, layout.feed]
     lo = normaliser.unnormalize(torch.full((A,), -1.0, dtype=torch.float64))[cols].numpy()
     half = normaliser.unnormalize(torch.zeros(A, dtype=torch.float64))[cols].numpy() - lo
+    f, v = cols
+    columns = slice(f, v + 1) if v == f + 1 else slice(f, v - 1 if v else None, -1) if v == f - 1 else cols
     out = AffineColumns(lo, half, (float(lo[0]), float(half[0]), float(lo[1]), float(half[1])),
-                        (half.reshape(1, 2, 1), (lo + half).reshape(1, 2, 1)))
+                        (half.reshape(1, 2, 1), (lo + half).reshape(1, 2, 1)), -half.reshape(1, 2, 1), columns)
     try:
         _AFFINE.setdefault(normaliser, {})[(layout, A)] = out
+    except TypeError:
+        pass
+    return out
+
+
+_TABLE_COLUMNS: "weakref.WeakKeyDictionary[StageTable, dict]" = weakref.WeakKeyDictionary()
+
+
+def _table_columns(table: StageTable, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The table's columns ``names`` as one float64 (S, len(names)) array and ``is_process`` (S,)
+    bool, cached per table object (taken to be immutable, as the stage rows it gathers are)."""
+    try:
+        return _TABLE_COLUMNS[table][names]
+    except (KeyError, TypeError):
+        pass
+    out = (torch.stack([getattr(table, k) for k in names], 1).detach().cpu().double().numpy(),
+           table.is_process.detach().cpu().numpy().astype(bool))
+    try:
+        _TABLE_COLUMNS.setdefault(table, {})[names] = out
     except TypeError:
         pass
     return out
@@ -167,10 +192,14 @@ class GuidancePlan:
 
     def __init__(self, stage_idx: torch.Tensor, table: StageTable, cfg: ConstraintConfig, B: int, H: int,
                  prev: torch.Tensor | None = None, rows: dict[str, torch.Tensor] | None = None):
-        rows = table.gather(stage_idx) if rows is None else rows
-        # the stage columns in one conversion: (B, 8, 1), in the order of _COLUMNS
-        col = torch.stack([rows[k] for k in self._COLUMNS], 1).detach().cpu().double().numpy().reshape(B, -1, 1)
-        mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1, 1)
+        if rows is None:               # the stage columns from the table's float64 copy: (B, 8, 1), mask (B, 1, 1)
+            cols, proc = _table_columns(table, self._COLUMNS)
+            sidx = np.asarray(stage_idx.numpy(force=True) if isinstance(stage_idx, torch.Tensor) else stage_idx,
+                              dtype=np.int64).reshape(B)
+            col, mask = cols[sidx].reshape(B, -1, 1), proc[sidx].reshape(B, 1, 1)
+        else:                          # the same values from gathered rows, in one conversion
+            col = torch.stack([rows[k] for k in self._COLUMNS], 1).detach().cpu().double().numpy().reshape(B, -1, 1)
+            mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1, 1)
         self.alpha, self.gamma = float(table.alpha), float(table.gamma)
         self.rough = bool(cfg.use_roughness and cfg.gamma_R)
         self.feas = bool(cfg.use_feasibility and cfg.gamma_P)
@@ -187,7 +216,9 @@ class GuidancePlan:
             self.prev = np.where(linked, p.reshape(B, 2, 1), 0.0)            # (B, 2, 1); 0 where unlinked
             self.linked = linked.reshape(B)
             self.first = step_masks(None, B, H, self.linked)[1].reshape(B, 1, H)   # 0: step 1 has no link
+            self.all_linked = bool(self.linked.all())    # then ``first`` is all ones: a product by it is exact
             self.lo, self.hi, self.step = col[:, 2:4], col[:, 4:6], col[:, 6:8]   # (B, 2, 1) each
+            self.neg_step = -self.step
             span = np.where(mask, self.hi - self.lo, 1.0)
             self.k = 2.0 * cfg.gamma_P / span**2 * mask                       # (B, 2, 1)
 
@@ -195,7 +226,11 @@ class GuidancePlan:
         """dG/dX (B, 2, H) at physical X = (F, v) (B, 2, H) (numpy float64); ``active`` (B, H) bool,
         optional: the steps the constraints cover (all when None)."""
         B, _, H = X.shape
-        on = None if active is None else np.asarray(active, dtype=np.float64).reshape(B, 1, H)
+        if active is not None:
+            active = np.asarray(active, dtype=bool)
+            if active.all():           # every step covered: the products by 1 below are exact, skip them
+                active = None
+        on = None if active is None else active.astype(np.float64).reshape(B, 1, H)
         if self.rough:
             Xc = np.maximum(X, LOG_FLOOR)
             c = self.c_R * (self.err0 + (self.coef * np.log(Xc)).sum(1))      # (B, H)
@@ -206,12 +241,14 @@ class GuidancePlan:
             g = np.zeros_like(X)
         if self.feas:
             bound = X - np.minimum(np.maximum(X, self.lo), self.hi)            # relu(X - hi) - relu(lo - X)
-            pair = self.first
+            pair = None if self.all_linked else self.first
             if on is not None:
                 bound = bound * on
                 pair = step_masks(on[:, 0], B, H, self.linked)[1].reshape(B, 1, H)
             d = X - np.concatenate((self.prev, X[..., :-1]), axis=-1)         # X_t - X_{t-1}
-            r = pair * (d - np.minimum(np.maximum(d, -self.step), self.step))   # sign(d) relu(|d| - step)
+            r = d - np.minimum(np.maximum(d, self.neg_step), self.step)        # sign(d) relu(|d| - step)
+            if pair is not None:
+                r = pair * r
             r[..., :-1] -= r[..., 1:]
             g += self.k * (bound + r)
         return g
@@ -232,19 +269,22 @@ def guidance_step(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tens
     its place."""
     B, H, A = x.shape
     plan = plan or GuidancePlan(stage_idx, table, cfg, B, H, prev, rows)
-    cols = [layout.force, layout.feed]
-    half, offset = _affine(normaliser, layout, A).stacked      # phys = x * half + offset, (1, 2, 1) each
+    aff = _affine(normaliser, layout, A)
+    half, offset = aff.stacked                                # phys = x * half + offset, (1, 2, 1) each
     xn = x.numpy(force=True)
-    X = xn[..., cols].transpose(0, 2, 1) * half + offset     # (B, 2, H) physical, float64
+    X = xn[..., aff.columns].transpose(0, 2, 1) * half + offset     # (B, 2, H) physical, float64
     act = None if active is None else np.asarray(active.numpy(force=True) if isinstance(active, torch.Tensor)
                                                  else active, dtype=bool).reshape(B, H)
-    d = (-scale) * half * plan.gradients(X, act)
+    g = plan.gradients(X, act)
+    d = aff.neg_half * g if scale == 1.0 else (-scale) * half * g     # (-1.0) * half is -half exactly
     m = cfg.max_guidance_step
     if m is not None:
-        d = np.minimum(np.maximum(d, -m), m)
-    d[~np.isfinite(d)] = 0.0                                 # a NaN (or, unclamped, an inf) does not move
+        np.minimum(np.maximum(d, -m, out=d), m, out=d)
+    finite = np.isfinite(d)
+    if not finite.all():
+        d[~finite] = 0.0                                      # a NaN (or, unclamped, an inf) does not move
     on = xn.copy()
-    on[..., cols] += d.transpose(0, 2, 1).astype(on.dtype)      # the step in the chunk's dtype, then added
+    on[..., aff.columns] += d.transpose(0, 2, 1).astype(on.dtype)      # the step in the chunk's dtype, then added
     out = torch.from_numpy(on).to(x.device)
     if not with_info:
         return out, None
