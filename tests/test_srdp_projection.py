@@ -515,6 +515,7 @@ def test_only_covered_steps_are_projected_each_run_as_a_chunk_of_its_own(coating
     proj = ChunkProjector(ConstraintConfig(horizon=16, projected_steps=8))
     out, res = project_actions(x, norm, stage, coating_table, proj, prev, active=active)
     assert torch.equal(out[0, 3:5], x[0, 3:5]) and torch.equal(out[1], x[1]) and torch.equal(out[:, 8:], x[:, 8:])
+    assert res.skipped.tolist() == [False, True, False]   # chunk 1 had no covered step
     phys = norm.unnormalize(x)
     F, v = phys[..., lay.force], phys[..., lay.feed]
     nan = torch.full((1, 2), float("nan"), dtype=torch.float64)

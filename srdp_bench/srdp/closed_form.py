@@ -20,8 +20,8 @@ class ProjectionResult:
     """Projected chunks (B, H) and per-chunk diagnostics (B,): ``infeasible`` (Omega empty or the
     solver could not reach it: the nearest point was returned), ``violation`` (largest exact
     constraint violation in the units of ``ConstraintConfig.feas_tol``), ``iterations`` (QPs
-    solved; 0 when the closed form answered or the chunk was skipped), ``skipped`` (non-process
-    stage: returned unchanged)."""
+    solved; 0 when the closed form answered or the chunk was skipped), ``skipped`` (returned
+    unchanged: a non-process stage, or no step covered by the ``active`` mask)."""
 
     F: torch.Tensor
     v: torch.Tensor

@@ -272,15 +272,18 @@ class ProjectionPlan:
         """(B,) bool: the chunks of a non-process stage (not projected)."""
         return np.array([p is None for p in self.params], dtype=bool)
 
-    def result(self, F, v, infeasible, viol, iters, like: torch.Tensor) -> ProjectionResult:
-        """The numpy outputs of :meth:`ChunkProjector.project_arrays` as a :class:`ProjectionResult`."""
+    def result(self, F, v, infeasible, viol, iters, like: torch.Tensor,
+               skipped: np.ndarray | None = None) -> ProjectionResult:
+        """The numpy outputs of :meth:`ChunkProjector.project_arrays` as a :class:`ProjectionResult`
+        (``skipped`` (B,): the chunks left as given; default :attr:`skipped`)."""
         def t(a):
             return torch.from_numpy(a).to(like.device)
 
         kw = dict(dtype=like.dtype, device=like.device)
         return ProjectionResult(F=torch.from_numpy(F).to(**kw), v=torch.from_numpy(v).to(**kw),
                                 infeasible=t(infeasible), violation=torch.from_numpy(viol).to(**kw),
-                                iterations=torch.from_numpy(iters), skipped=t(self.skipped))
+                                iterations=torch.from_numpy(iters),
+                                skipped=t(self.skipped if skipped is None else skipped))
 
 
 def _covered(active, i: int, H: int) -> list[bool] | None:
@@ -329,9 +332,11 @@ class ProjectionRecord:
         B, H, f, fv = xn.shape[0], self.H, self.layout.force, self.layout.feed
         outF, outv = lo_F + (xn[..., f] + 1.0) * h_F, lo_v + (xn[..., fv] + 1.0) * h_v   # (B, T) physical
         inf_, viol_, iters = np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B, dtype=np.int64)
+        skipped = np.ones(B, dtype=bool)          # a non-process chunk, or one with no step covered
         for i, F, v, infeasible, viol, n_qp in self.rows:
             outF[i, :H], outv[i, :H], inf_[i], viol_[i], iters[i] = F, v, infeasible, viol, n_qp
-        return self.plan.result(outF, outv, inf_, viol_, iters, like=self.like)
+            skipped[i] = False
+        return self.plan.result(outF, outv, inf_, viol_, iters, like=self.like, skipped=skipped)
 
 
 def project_actions(x: torch.Tensor, normaliser: Normaliser, stage_idx: torch.Tensor, table: StageTable,
