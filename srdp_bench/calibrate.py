@@ -59,14 +59,15 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 
 from srdp_bench.atomic_io import atomic_write_text  # noqa: E402
+from srdp_bench.evaluation.protocol import protocol_seed_ranges  # noqa: E402
 from srdp_bench.calibration_passes import PassRecord, fit_records, judge, run_passes  # noqa: E402
 from srdp_bench.law_fit import LawFit, dose, format_fit  # noqa: E402
 from srdp_bench.process_model import CALIBRATION_FORMAT, CalibratedLaw, calibration_path  # noqa: E402
 
-# Seeds used elsewhere: demonstrations, dev seeds (9001 and up), the README's GIF seeds (5001-5024)
-# and the tests' small seeds (all below 10 000), and the protocol file's seeds (20001-23018).
-# Calibration episodes must not reuse them.
-RESERVED_SEEDS = ((0, 9999), (20001, 23018))
+# Seeds used elsewhere, which calibration episodes must not reuse: demonstrations, dev seeds (9001
+# and up), the README's GIF seeds (5001-5024) and the tests' small seeds, all below 10 000; and the
+# protocol file's seeds (read from the file, :func:`protocol_seed_ranges`).
+BELOW_PROTOCOL_SEEDS = (0, 9999)
 GRIDS_FILE = Path(__file__).parent / "data" / "calibration_grids.toml"
 GRID_KEYS = ("forces", "rpms", "feeds", "min_dose")
 
@@ -89,8 +90,13 @@ DEFAULT_GRIDS = load_grids()
 TASKS = tuple(DEFAULT_GRIDS)
 
 
+def reserved_seed_ranges() -> list[tuple[int, int]]:
+    """The seed ranges calibration must not use: below 10 000 and the shipped protocols' seeds."""
+    return [BELOW_PROTOCOL_SEEDS, *protocol_seed_ranges()]
+
+
 def _overlaps_reserved(first: int, last: int) -> list[tuple[int, int]]:
-    return [(a, b) for a, b in RESERVED_SEEDS if first <= b and last >= a]
+    return [(a, b) for a, b in reserved_seed_ranges() if first <= b and last >= a]
 
 
 @dataclass

@@ -84,7 +84,13 @@ def test_config_defaults_validation_and_seed_ranges():
     with pytest.raises(ValueError, match="reserved"):
         cal.CalibrateConfig(task="coating", seed=5001)
     with pytest.raises(ValueError, match="reserved"):
-        cal.CalibrateConfig(task="inner", seed=19990)          # runs into 20001..23018
+        cal.CalibrateConfig(task="inner", seed=19990)          # runs into the paper protocol's 20001..
+    from srdp_bench.evaluation.protocol import available_protocols, load_protocol
+    for name in available_protocols():                     # every shipped protocol seed, read off the file
+        for tp in load_protocol(name).tasks.values():
+            for seed in (tp.seeds[0][0], tp.seeds[-1][-1]):
+                with pytest.raises(ValueError, match="reserved"):
+                    cal.CalibrateConfig(task="coating", seed=seed)
     with pytest.raises(ValueError, match="two distinct levels"):
         cal.CalibrateConfig(forces=(10.0, 10.0))
     with pytest.raises(ValueError, match="positive"):

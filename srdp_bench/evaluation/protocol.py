@@ -141,6 +141,18 @@ def load_protocol(name: str, path: Path | str | None = None) -> Protocol:
                     trials=trials, tasks=tasks, path=path, policies=tuple(policies))
 
 
+def protocol_seed_ranges(path: Path | str | None = None) -> list[tuple[int, int]]:
+    """(first, last) of the episode seeds of each protocol and task in the file (default: the
+    shipped one), sorted; the seeds other runs (calibration, say) must not reuse."""
+    ranges = set()
+    for name in available_protocols(path):
+        for tp in load_protocol(name, path).tasks.values():
+            flat = [s for grp in tp.seeds for s in grp]
+            if flat:
+                ranges.add((min(flat), max(flat)))
+    return sorted(ranges)
+
+
 def workflow_worst_case_steps(task: str, workflow: tuple[str, ...] | None) -> int | None:
     """Control steps an episode of ``task`` needs at most for every stage of ``workflow`` (None: all
     of the task's) to be judged (``tasks.task_config.worst_case_steps``); None for a task that has no
