@@ -26,12 +26,15 @@ v; nothing touches an env.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
 import torch
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "data" / "calibration"
@@ -269,9 +272,21 @@ class StageTable:
                  "dF", "dv", "omega")
         return {n: getattr(self, n)[idx] for n in names}
 
+    def float64_columns(self, names: tuple[str, ...]) -> np.ndarray:
+        """The fields ``names`` stacked as one float64 numpy array (S, len(names)) (``is_process``
+        as 0 / 1), built once per table and names: the hot paths index it per chunk."""
+        out = self._float64.get(names)
+        if out is None:
+            out = self._float64[names] = torch.stack([getattr(self, n).double() for n in names], 1).detach().cpu().numpy()
+        return out
+
+    @functools.cached_property
+    def _float64(self) -> dict[tuple[str, ...], np.ndarray]:
+        return {}
+
     def to(self, device=None, dtype=None) -> "StageTable":
         kw = {}
-        for n, v in self.__dict__.items():
+        for n, v in ((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)):
             if torch.is_tensor(v):
                 kw[n] = v.to(device=device) if v.dtype == torch.bool else v.to(device=device, dtype=dtype)
             else:

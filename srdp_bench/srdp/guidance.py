@@ -148,25 +148,6 @@ def _affine(normaliser: Normaliser, layout: ActionLayout, A: int) -> AffineColum
     return out
 
 
-_TABLE_COLUMNS: "weakref.WeakKeyDictionary[StageTable, dict]" = weakref.WeakKeyDictionary()
-
-
-def _table_columns(table: StageTable, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """The table's columns ``names`` as one float64 (S, len(names)) array and ``is_process`` (S,)
-    bool, cached per table object (taken to be immutable, as the stage rows it gathers are)."""
-    try:
-        return _TABLE_COLUMNS[table][names]
-    except (KeyError, TypeError):
-        pass
-    out = (torch.stack([getattr(table, k) for k in names], 1).detach().cpu().double().numpy(),
-           table.is_process.detach().cpu().numpy().astype(bool))
-    try:
-        _TABLE_COLUMNS.setdefault(table, {})[names] = out
-    except TypeError:
-        pass
-    return out
-
-
 class GuidancePlan:
     """The guidance objective ``G = gamma_R E_R + gamma_P E_P`` of :func:`constraint_energies`
     (disabled terms dropped) with its closed-form gradient, for one batch of chunks.
@@ -193,10 +174,10 @@ class GuidancePlan:
     def __init__(self, stage_idx: torch.Tensor, table: StageTable, cfg: ConstraintConfig, B: int, H: int,
                  prev: torch.Tensor | None = None, rows: dict[str, torch.Tensor] | None = None):
         if rows is None:               # the stage columns from the table's float64 copy: (B, 8, 1), mask (B, 1, 1)
-            cols, proc = _table_columns(table, self._COLUMNS)
             sidx = np.asarray(stage_idx.numpy(force=True) if isinstance(stage_idx, torch.Tensor) else stage_idx,
                               dtype=np.int64).reshape(B)
-            col, mask = cols[sidx].reshape(B, -1, 1), proc[sidx].reshape(B, 1, 1)
+            col = table.float64_columns(self._COLUMNS)[sidx].reshape(B, -1, 1)
+            mask = table.float64_columns(("is_process",))[sidx].reshape(B, 1, 1) != 0
         else:                          # the same values from gathered rows, in one conversion
             col = torch.stack([rows[k] for k in self._COLUMNS], 1).detach().cpu().double().numpy().reshape(B, -1, 1)
             mask = rows["is_process"].detach().cpu().numpy().reshape(B, 1, 1)
